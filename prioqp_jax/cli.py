@@ -1,0 +1,162 @@
+"""The `prioqp` console script.
+
+    prioqp hexagon --out DIR          the paper's Fig. 2 experiment (JSON + two PNGs)
+    prioqp <command> --help           every command's options
+
+Bad arguments exit with status 2 and a one-line message on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports errors as one line (no usage dump) and exits 2."""
+
+    def error(self, message):
+        self.exit(2, f"prioqp: error: {message}\n")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return v
+
+
+def _unit_interval(text: str) -> float:
+    v = _positive_float(text)
+    if not v < 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(data, f)
+
+
+def _cmd_hexagon(args) -> int:
+    from prioqp_jax import plotting
+    from prioqp_jax.scenarios import HexagonSettings, run_hexagon
+
+    settings = HexagonSettings(
+        value_functions=args.value_functions,
+        l=args.l,
+        kappa=args.kappa,
+        dt=args.dt,
+        speed_limit=args.speed_limit,
+        record_every=args.record_every,
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"hexagon: {settings.num_steps} steps of dt={settings.dt} s "
+          f"({settings.value_functions} value functions) ...", flush=True)
+    result = run_hexagon(settings)
+    _write_json(out / "hexagon.json", result)
+    plotting.hexagon_snapshots(result, out / "hexagon_snapshots.png")
+    plotting.value_curves(result, out / "hexagon_values.png")
+    print(f"compiled in {result['compile_s']:.1f} s, simulated in {result['wall_s']:.1f} s; "
+          f"failed QP steps: {result['failed_steps']}")
+    for ph in result["phases"]:
+        d = ", ".join(f"{v:.3f}" for v in ph["goal_distance"])
+        print(f"  end of phase {ph['phase']} (t={ph['t']:.0f} s): worst edge error "
+              f"{ph['worst_edge_error']:.3f}, goal distances [{d}]")
+    print(f"wrote {out / 'hexagon.json'}, {out / 'hexagon_snapshots.png'}, "
+          f"{out / 'hexagon_values.png'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="prioqp",
+        description="Prioritized stacks of learned robot tasks as a batched CLF-QP (JAX).",
+    )
+    from prioqp_jax import __version__
+
+    parser.add_argument("--version", action="version", version=f"prioqp-jax {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    hx = sub.add_parser(
+        "hexagon",
+        help="the paper's hexagon experiment (Fig. 2): 6 robots, 4 tasks, 3 priority stacks",
+        description=(
+            "Run the paper's Section 4 experiment: a hexagon formation (T1) and three "
+            "go-to-goal tasks (T2-T4) under the stacks T2,T3,T4 > T1 (0-15 s), "
+            "T1 > T2,T3,T4 (15-30 s) and T1 > T2 > T3,T4 (30-45 s). Writes "
+            "DIR/hexagon.json, DIR/hexagon_snapshots.png and DIR/hexagon_values.png."
+        ),
+    )
+    hx.add_argument("--out", required=True, help="output directory (created if missing)")
+    hx.add_argument("--value-functions", choices=("learned", "analytic"), default=None,
+                    help="task value functions: the shipped learned networks or the "
+                         "analytic E(x), ||x_j - g||^2 (default: learned when shipped)")
+    hx.add_argument("--l", type=_unit_interval, default=1e-3,
+                    help="priority slack ratio l in (0, 1) (default 1e-3)")
+    hx.add_argument("--kappa", type=_positive_float, default=10.0,
+                    help="slack weight kappa (default 10)")
+    hx.add_argument("--dt", type=_positive_float, default=1e-3,
+                    help="integration step in s; must divide 45 s (default 1e-3)")
+    hx.add_argument("--speed-limit", type=_positive_float, default=0.5,
+                    help="per-component robot speed bound (default 0.5)")
+    hx.add_argument("--record-every", type=_positive_int, default=50,
+                    help="steps between recorded frames (default 50)")
+    hx.set_defaults(func=_cmd_hexagon)
+
+    try:
+        from prioqp_jax.learning import commands as learning_commands
+    except ImportError:
+        learning_commands = None
+    if learning_commands is not None:
+        learning_commands.add_subcommands(sub)
+    return parser
+
+
+def _default_value_functions() -> str:
+    try:
+        from prioqp_jax.learning import pretrained_available
+    except ImportError:
+        return "analytic"
+    return "learned" if pretrained_available() else "analytic"
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    if getattr(args, "value_functions", "unset") is None:
+        args.value_functions = _default_value_functions()
+
+    import jax
+
+    # Entry points may set global config; the library never does.
+    jax.config.update("jax_enable_x64", True)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as e:
+        print(f"prioqp: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,251 @@
+"""The prioritized CLF-QP controller at one state (paper eq. (10), with Sontag's sigma).
+
+For tasks i = 1..M with value functions J_i and the dynamics x' = f0(x) + f1(x) u, the
+control step solves, over z = [u (m,), delta (M,)],
+
+    minimize    ||u||^2 + kappa ||delta||^2
+    subject to  (1/lambda_i) (L_f0 J_i + L_f1 J_i u + sigma_i) <= delta_i    (task rows)
+                K delta >= 0                                                  (priorities)
+                -v_max <= u_k <= v_max                                        (optional)
+
+with L_f0 J_i = dJ_i/dx f0(x), L_f1 J_i = dJ_i/dx f1(x) (jax autodiff) and the modified
+Sontag term sigma_i = sqrt((L_f0 J_i)^2 + q_i(x) ||L_f1 J_i||^2).
+
+Row scaling. lambda_i(x) > 0 rescales task i's constraint; with delta_i = 0 the feasible
+set is unchanged, but the slack delta_i, which K compares between tasks, is measured in
+the row's units. The default `normalize_rows=True` takes lambda_i = task.lam(x) *
+||L_f1 J_i(x)||: every row then reads "the velocity along -grad J_i is at least sigma_i /
+||L_f1 J_i|| (= sqrt(q_i) when f0 = 0), up to delta_i", so slacks of a quartic formation
+energy and a quadratic goal distance are comparable and the priorities in K mean what they
+say. With `normalize_rows=False`, lambda_i = task.lam(x) (1 by default: V = J, raw rows).
+We divide sigma_i by lambda_i together with the Lie derivatives, i.e. we scale the whole
+inequality; for lambda_i = 1 this is exactly the paper's row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from prioqp_jax.dynamics import ControlAffine
+from prioqp_jax.qp import QPSolution, solve_qp
+from prioqp_jax.tasks import Task
+
+Array = jnp.ndarray
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Static structure of the controller (hashable; a change recompiles).
+
+    Attributes:
+        dynamics: the control-affine system.
+        speed_limit: v_max bound on every input component |u_k| <= v_max (2 m rows), or
+            None for unbounded inputs.
+        normalize_rows: scale each task row by ||L_f1 J_i|| (see the module docstring).
+        row_eps: floor on the row norm used in that scaling, so a task sitting exactly at
+            its goal (grad J = 0) gives the harmless row 0 <= delta_i.
+        solver_method: passed to `solve_qp` as `method`.
+        solver_options: extra keyword arguments for `solve_qp`, as a tuple of pairs.
+    """
+
+    dynamics: ControlAffine
+    speed_limit: float | None = None
+    normalize_rows: bool = True
+    row_eps: float = 1e-9
+    solver_method: str = "active_set"
+    solver_options: tuple = ()
+
+    def __post_init__(self):
+        if not isinstance(self.dynamics, ControlAffine):
+            raise ValueError(f"dynamics must be a ControlAffine system, got {self.dynamics!r}")
+        if self.speed_limit is not None and not float(self.speed_limit) > 0:
+            raise ValueError(f"speed_limit must be positive or None, got {self.speed_limit}")
+        if not self.row_eps > 0:
+            raise ValueError(f"row_eps must be positive, got {self.row_eps}")
+
+
+class TaskRows(NamedTuple):
+    """The task constraints of the QP, before the slack columns are attached.
+
+    Attributes:
+        a: (M, m) row i is L_f1 J_i / lambda_i.
+        b: (M,) b_i = -(L_f0 J_i + sigma_i) / lambda_i, so the row reads a_i u - delta_i <= b_i.
+        values: (M,) J_i(x).
+        grads: (M, n) dJ_i/dx.
+        sigma: (M,) sigma_i (unscaled).
+        lam: (M,) lambda_i used.
+    """
+
+    a: Array
+    b: Array
+    values: Array
+    grads: Array
+    sigma: Array
+    lam: Array
+
+
+class QPProblem(NamedTuple):
+    """One controller QP in `solve_qp` form: min 1/2 z'Pz + q'z s.t. G z <= h.
+
+    Attributes:
+        P: (m + M,) diagonal Hessian 2 [1 .. 1, kappa .. kappa].
+        q: (m + M,) zeros.
+        G: (M + R + 2m*[speed limit], m + M) stacked rows.
+        h: matching right-hand side.
+    """
+
+    P: Array
+    q: Array
+    G: Array
+    h: Array
+
+
+class ControlOutput(NamedTuple):
+    """Result of one control step.
+
+    Attributes:
+        u: (m,) control input.
+        delta: (M,) task slacks.
+        values: (M,) J_i(x).
+        status: int32 QP status (`prioqp_jax.QPStatus`; 0 = SOLVED).
+        qp: the full `QPSolution` (pass it back as `init` to warm-start the next step).
+    """
+
+    u: Array
+    delta: Array
+    values: Array
+    status: Array
+    qp: QPSolution
+
+
+def _safe_sqrt(s: Array) -> Array:
+    """sqrt with a finite derivative at 0 (the double-where trick)."""
+    pos = s > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
+
+
+def task_rows(
+    config: ControllerConfig, x: Array, tasks: Sequence[Task], task_mask: Array | None = None
+) -> TaskRows:
+    """Task constraint rows at state x from autodiff of each J_i.
+
+    Args:
+        config: controller structure.
+        x: (n,) state.
+        tasks: M tasks.
+        task_mask: optional (M,) 0/1; a removed task's row becomes 0 <= delta_i.
+    """
+    dyn = config.dynamics
+    f0 = dyn.drift(x)
+    f1 = dyn.input_matrix(x)
+    vals, grads, qs, lams = [], [], [], []
+    for task in tasks:  # M is small and static; each task may be a different network
+        v, g = jax.value_and_grad(task.value)(x)
+        vals.append(v)
+        grads.append(g)
+        qs.append(task.state_cost(x))
+        lams.append(task.lam(x))
+    values, grads = jnp.stack(vals), jnp.stack(grads)
+    q, lam = jnp.stack(qs), jnp.stack(lams)
+    lf0 = grads @ f0
+    lf1 = grads @ f1
+    lf1_sq = jnp.sum(lf1 * lf1, axis=-1)
+    sigma = _safe_sqrt(lf0 * lf0 + jnp.maximum(q, 0.0) * lf1_sq)
+    if config.normalize_rows:
+        lam = lam * jnp.sqrt(lf1_sq + config.row_eps**2)
+    a = lf1 / lam[:, None]
+    b = -(lf0 + sigma) / lam
+    if task_mask is not None:
+        task_mask = jnp.asarray(task_mask, dtype=x.dtype)
+        a = a * task_mask[:, None]
+        b = b * task_mask
+    return TaskRows(a=a, b=b, values=values, grads=grads, sigma=sigma, lam=lam)
+
+
+def build_qp(
+    config: ControllerConfig,
+    x: Array,
+    tasks: Sequence[Task],
+    K: Array,
+    kappa: Array,
+    task_mask: Array | None = None,
+) -> tuple[QPProblem, TaskRows]:
+    """Assemble the controller QP at x.
+
+    Args:
+        config: controller structure.
+        x: (n,) state.
+        tasks: M tasks.
+        K: (R, M) prioritization matrix (zero rows allowed as padding).
+        kappa: scalar > 0, the slack weight.
+        task_mask: optional (M,) 0/1 active tasks.
+
+    Returns:
+        (the QP, the task rows it was built from).
+    """
+    rows = task_rows(config, x, tasks, task_mask)
+    M, m = rows.a.shape
+    dtype = rows.a.dtype
+    K = jnp.asarray(K, dtype=dtype)
+    R = K.shape[0]
+    kappa = jnp.asarray(kappa, dtype=dtype)
+    P = 2.0 * jnp.concatenate([jnp.ones(m, dtype), jnp.broadcast_to(kappa, (M,))])
+    blocks = [
+        jnp.concatenate([rows.a, -jnp.eye(M, dtype=dtype)], axis=1),
+        jnp.concatenate([jnp.zeros((R, m), dtype), -K], axis=1),
+    ]
+    rhs = [rows.b, jnp.zeros(R, dtype)]
+    if config.speed_limit is not None:
+        eye = jnp.eye(m, dtype=dtype)
+        zeros = jnp.zeros((m, M), dtype)
+        blocks += [jnp.concatenate([eye, zeros], 1), jnp.concatenate([-eye, zeros], 1)]
+        rhs += [jnp.full(2 * m, config.speed_limit, dtype)]
+    G = jnp.concatenate(blocks, axis=0)
+    h = jnp.concatenate(rhs)
+    return QPProblem(P=P, q=jnp.zeros(m + M, dtype), G=G, h=h), rows
+
+
+def prioritized_control(
+    config: ControllerConfig,
+    x: Array,
+    tasks: Sequence[Task],
+    K: Array,
+    kappa: Array,
+    task_mask: Array | None = None,
+    init: QPSolution | None = None,
+) -> ControlOutput:
+    """Solve the prioritized CLF-QP at state x and return the control.
+
+    A single-instance kernel: `jax.vmap` it over states, tasks' params, K and kappa.
+
+    Args:
+        config: controller structure (static).
+        x: (n,) state.
+        tasks: sequence of M `Task`s (their params are traced).
+        K: (R, M) prioritization matrix, K delta >= 0.
+        kappa: scalar slack weight > 0.
+        task_mask: optional (M,) 0/1 active tasks.
+        init: optional previous `QPSolution` of the same shape, to warm-start.
+
+    Returns:
+        `ControlOutput` with u (m,), delta (M,), values (M,), status and the QP solution.
+    """
+    qp, rows = build_qp(config, x, tasks, K, kappa, task_mask)
+    sol = solve_qp(
+        qp.P,
+        qp.q,
+        qp.G,
+        qp.h,
+        method=config.solver_method,
+        init=init,
+        **dict(config.solver_options),
+    )
+    m = config.dynamics.control_dim
+    return ControlOutput(
+        u=sol.z[:m], delta=sol.z[m:], values=rows.values, status=sol.status, qp=sol
+    )

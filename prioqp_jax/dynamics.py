@@ -1,0 +1,135 @@
+"""Control-affine dynamics  x' = f0(x) + f1(x) u.
+
+A system is a small frozen dataclass: its sizes and its two vector fields are *static*
+structure (hashable, so it can be a static argument of `jax.jit`), while states and inputs
+are traced arrays. Every function here takes one state; batch with `jax.vmap`.
+
+The paper's robots are planar single integrators x_i' = u_i; a team of N of them is one
+control-affine system on the stacked state x = [x_1, ..., x_N] in R^{2N} with f0 = 0 and
+f1 = I (Appendix B). The double integrator of Appendix A is x' = A x + B u.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+Array = jnp.ndarray
+
+
+@dataclass(frozen=True)
+class ControlAffine(ABC):
+    """A control-affine system x' = f0(x) + f1(x) u.
+
+    Subclasses define `drift` (f0: (n,) -> (n,)) and `input_matrix` (f1: (n,) -> (n, m)).
+
+    Attributes:
+        state_dim: n, the size of x.
+        control_dim: m, the size of u.
+    """
+
+    state_dim: int
+    control_dim: int
+
+    @abstractmethod
+    def drift(self, x: Array) -> Array:
+        """f0(x): (n,) drift vector field."""
+
+    @abstractmethod
+    def input_matrix(self, x: Array) -> Array:
+        """f1(x): (n, m) input vector fields as columns."""
+
+    def velocity(self, x: Array, u: Array) -> Array:
+        """x' = f0(x) + f1(x) u, shape (n,)."""
+        return self.drift(x) + self.input_matrix(x) @ u
+
+    def step(self, x: Array, u: Array, dt: float) -> Array:
+        """One explicit (forward Euler) step x + dt (f0(x) + f1(x) u), shape (n,)."""
+        return x + dt * self.velocity(x, u)
+
+    @property
+    def driftless(self) -> bool:
+        """True when f0 = 0 identically (Proposition 1's assumption 2)."""
+        return False
+
+
+@dataclass(frozen=True)
+class SingleIntegratorTeam(ControlAffine):
+    """N robots in R^d with x_i' = u_i, stacked: x, u in R^{N d}, f0 = 0, f1 = I.
+
+    Robot i's position is x[i*d:(i+1)*d]; `positions(x)` reshapes to (N, d).
+    """
+
+    num_robots: int = 1
+    robot_dim: int = 2
+
+    def __init__(self, num_robots: int, robot_dim: int = 2):
+        if int(num_robots) < 1:
+            raise ValueError(f"num_robots must be >= 1, got {num_robots}")
+        if int(robot_dim) < 1:
+            raise ValueError(f"robot_dim must be >= 1, got {robot_dim}")
+        n = int(num_robots) * int(robot_dim)
+        object.__setattr__(self, "state_dim", n)
+        object.__setattr__(self, "control_dim", n)
+        object.__setattr__(self, "num_robots", int(num_robots))
+        object.__setattr__(self, "robot_dim", int(robot_dim))
+
+    def drift(self, x: Array) -> Array:
+        return jnp.zeros_like(x)
+
+    def input_matrix(self, x: Array) -> Array:
+        return jnp.eye(self.state_dim, dtype=x.dtype)
+
+    def velocity(self, x: Array, u: Array) -> Array:
+        return u  # f1 = I: skip the (n, n) matmul on the hot path
+
+    def positions(self, x: Array) -> Array:
+        """(N d,) team state -> (N, d) robot positions."""
+        return x.reshape(x.shape[:-1] + (self.num_robots, self.robot_dim))
+
+    @property
+    def driftless(self) -> bool:
+        return True
+
+
+@dataclass(frozen=True)
+class LinearSystem(ControlAffine):
+    """x' = A x + B u with constant A (n, n) and B (n, m), stored as nested tuples (hashable)."""
+
+    A: tuple = ()
+    B: tuple = ()
+
+    def __init__(self, A, B):
+        A = np.asarray(A, dtype=float)
+        B = np.asarray(B, dtype=float)
+        if A.ndim != 2 or A.shape[0] != A.shape[1]:
+            raise ValueError(f"A must be square (n, n), got shape {A.shape}")
+        if B.ndim != 2 or B.shape[0] != A.shape[0]:
+            raise ValueError(f"B must be (n, m) with n = {A.shape[0]}, got shape {B.shape}")
+        object.__setattr__(self, "state_dim", A.shape[0])
+        object.__setattr__(self, "control_dim", B.shape[1])
+        object.__setattr__(self, "A", tuple(map(tuple, A.tolist())))
+        object.__setattr__(self, "B", tuple(map(tuple, B.tolist())))
+
+    def drift(self, x: Array) -> Array:
+        return jnp.asarray(self.A, dtype=x.dtype) @ x
+
+    def input_matrix(self, x: Array) -> Array:
+        return jnp.asarray(self.B, dtype=x.dtype)
+
+    @property
+    def driftless(self) -> bool:
+        return not np.any(np.asarray(self.A))
+
+
+def double_integrator() -> LinearSystem:
+    """The double integrator of Appendix A: x1' = x2, x2' = u (n = 2, m = 1)."""
+    return LinearSystem(A=[[0.0, 1.0], [0.0, 0.0]], B=[[0.0], [1.0]])
+
+
+def single_integrator_team(num_robots: int, robot_dim: int = 2) -> SingleIntegratorTeam:
+    """A team of `num_robots` single integrators in R^robot_dim (the paper's robots)."""
+    return SingleIntegratorTeam(num_robots, robot_dim)

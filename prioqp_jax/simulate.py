@@ -1,0 +1,202 @@
+"""Closed-loop simulation: the controller inside `jax.lax.scan`, vmapped over teams.
+
+One rollout integrates x_{k+1} = x_k + dt (f0(x_k) + f1(x_k) u_k) with u_k from the
+prioritized QP at x_k (explicit Euler, fixed dt), each QP warm-started from the previous
+step's solution. Everything that varies between teams (initial state, task parameters such
+as goals, the priority schedule, kappa) lives in a `Scenario` pytree; everything that fixes
+shapes or code (dynamics, dt, step count, solver options) lives in the hashable `SimConfig`.
+`simulate_batch` is `jax.vmap(simulate)` over a batch of scenarios: no Python loop over
+teams or steps.
+
+Recording: the state is kept every `record_every` steps (and at the end), so long runs at a
+small dt return T = num_steps // record_every + 1 frames rather than every step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from prioqp_jax.controller import ControllerConfig, prioritized_control
+from prioqp_jax.priority import PrioritySchedule
+from prioqp_jax.qp import QPStatus
+
+Array = jnp.ndarray
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Static settings of a rollout (hashable; a change recompiles).
+
+    Attributes:
+        controller: the controller's static structure (dynamics, speed limit, solver).
+        dt: integration step in seconds.
+        num_steps: number of control steps; the horizon is num_steps * dt.
+        record_every: keep one frame every this many steps (num_steps must be a multiple).
+    """
+
+    controller: ControllerConfig
+    dt: float
+    num_steps: int
+    record_every: int = 1
+
+    def __post_init__(self):
+        if not self.dt > 0:
+            raise ValueError(f"dt must be positive, got {self.dt}")
+        if int(self.num_steps) < 1:
+            raise ValueError(f"num_steps must be >= 1, got {self.num_steps}")
+        if int(self.record_every) < 1 or self.num_steps % self.record_every:
+            raise ValueError(
+                f"record_every ({self.record_every}) must be >= 1 and divide "
+                f"num_steps ({self.num_steps})"
+            )
+
+    @property
+    def num_frames(self) -> int:
+        return self.num_steps // self.record_every + 1
+
+
+@struct.dataclass
+class Scenario:
+    """Everything about one team that is data, not structure (all traced).
+
+    Attributes:
+        x0: (n,) initial state.
+        tasks: tuple of M `Task`s (their params, e.g. goals, are traced).
+        schedule: `PrioritySchedule` (K and task masks over time).
+        kappa: scalar slack weight.
+    """
+
+    x0: Array
+    tasks: tuple
+    schedule: PrioritySchedule
+    kappa: Array
+
+
+class Trajectory(NamedTuple):
+    """A recorded rollout; under `simulate_batch` every field gains a leading team axis.
+
+    Attributes:
+        t: (T,) times of the frames.
+        x: (T, n) states.
+        u: (T, m) controls computed at those states.
+        delta: (T, M) slacks.
+        values: (T, M) J_i(x) of every task.
+        status: (T,) worst QP status code over the steps since the previous frame.
+        failed_steps: scalar int32, steps whose QP status was not SOLVED or whose state or
+            control was non-finite, over the whole rollout.
+        max_iterations: scalar int32, the most QP iterations any step used.
+    """
+
+    t: Array
+    x: Array
+    u: Array
+    delta: Array
+    values: Array
+    status: Array
+    failed_steps: Array
+    max_iterations: Array
+
+
+class _StepRecord(NamedTuple):
+    u: Array
+    delta: Array
+    values: Array
+    status: Array
+    iterations: Array
+    bad: Array
+
+
+def _control(config: SimConfig, scenario: Scenario, x: Array, t: Array, init=None):
+    K, mask = scenario.schedule.at(t)
+    return prioritized_control(
+        config.controller, x, scenario.tasks, K, scenario.kappa, mask, init=init
+    )
+
+
+def _step(config: SimConfig, scenario: Scenario, carry, k):
+    x, qp_prev = carry
+    out = _control(config, scenario, x, k.astype(x.dtype) * config.dt, qp_prev)
+    x_next = config.controller.dynamics.step(x, out.u, config.dt)
+    bad = (out.status != QPStatus.SOLVED) | ~jnp.all(jnp.isfinite(x_next))
+    record = _StepRecord(out.u, out.delta, out.values, out.status, out.qp.iterations, bad)
+    return (x_next, out.qp), record
+
+
+def simulate(scenario: Scenario, config: SimConfig) -> Trajectory:
+    """Roll one team out for `config.num_steps` steps (jit-compiled on first call).
+
+    Args:
+        scenario: initial state, tasks, schedule and kappa of the team.
+        config: static rollout settings.
+
+    Returns:
+        `Trajectory` with T = config.num_frames frames.
+    """
+    return _simulate_jit(scenario, config)
+
+
+def _simulate(scenario: Scenario, config: SimConfig) -> Trajectory:
+    x0 = scenario.x0
+    zero = jnp.zeros((), x0.dtype)
+    qp0 = _control(config, scenario, x0, zero).qp  # a cold solve: the first warm start
+    step = partial(_step, config, scenario)
+    E = config.record_every
+
+    def block(carry, b):
+        x_begin = carry[0]
+        carry, rec = jax.lax.scan(step, carry, b * E + jnp.arange(E))
+        frame = (x_begin, rec.u[0], rec.delta[0], rec.values[0])
+        summary = (jnp.max(rec.status), jnp.sum(rec.bad), jnp.max(rec.iterations))
+        return carry, (frame, summary)
+
+    n_blocks = config.num_steps // E
+    (x_end, qp_end), (frames, summaries) = jax.lax.scan(
+        block, (x0, qp0), jnp.arange(n_blocks)
+    )
+    t_end = jnp.asarray(config.num_steps * config.dt, x0.dtype)
+    last = _control(config, scenario, x_end, t_end, qp_end)
+    xs, us, deltas, values = frames
+    status, bad, iters = summaries
+
+    def append(seq, item):
+        return jnp.concatenate([seq, item[None]], axis=0)
+
+    return Trajectory(
+        t=jnp.arange(config.num_frames, dtype=x0.dtype) * (E * config.dt),
+        x=append(xs, x_end),
+        u=append(us, last.u),
+        delta=append(deltas, last.delta),
+        values=append(values, last.values),
+        status=append(status, last.status),
+        failed_steps=jnp.sum(bad).astype(jnp.int32),
+        max_iterations=jnp.max(iters).astype(jnp.int32),
+    )
+
+
+_simulate_jit = jax.jit(_simulate, static_argnames="config")
+
+
+@partial(jax.jit, static_argnames="config")
+def simulate_batch(scenarios: Scenario, config: SimConfig) -> Trajectory:
+    """`simulate` vmapped over a batch of scenarios (leading axis on every leaf).
+
+    Args:
+        scenarios: a `Scenario` whose leaves carry a leading batch axis B (stack single
+            scenarios with `stack_scenarios`).
+        config: static rollout settings, shared by the batch.
+
+    Returns:
+        `Trajectory` with a leading axis B on every field.
+    """
+    return jax.vmap(lambda s: _simulate(s, config))(scenarios)
+
+
+def stack_scenarios(scenarios) -> Scenario:
+    """Stack a list of same-structure `Scenario`s into one batched `Scenario`."""
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *scenarios)
