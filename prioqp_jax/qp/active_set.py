@@ -1,0 +1,362 @@
+"""Dense dual active-set QP solver with proximal regularization (single-instance kernel).
+
+Problem::
+
+    minimize_z   1/2 z'Pz + q'z      subject to   Gz <= h,   Az = b
+
+with ``P`` positive definite, either diagonal (given as ``(n,)``) or dense ``(n, n)``.
+
+Method (see ``docs`` in :func:`solve_qp_active_set`):
+
+1. *Scaling.* With ``P = L L'`` (``L = diag(sqrt(p))`` for a diagonal Hessian) the change of
+   variables ``z~ = L'z`` turns the objective into ``1/2 |z~|^2 + q~'z~``; the rows
+   ``C = [A; G]`` become ``C L^{-T}`` and are normalized to unit Euclidean norm (an all-zero
+   row, used as padding, stays zero). Finally ``q~`` and the right-hand sides are divided by
+   one scalar so that the data is O(1). None of this changes the solution; it makes the
+   tolerances and the regularization below dimensionless.
+2. *Dual.* The dual is the bound-constrained QP ``min_w 1/2 w'Hw + c'w`` with ``w_ineq >= 0``
+   (equality multipliers free), ``H = C~ C~'`` (unit diagonal, **singular** whenever rows are
+   linearly dependent, e.g. all-pairs priority rows) and ``c = d~ + C~ q~``. Its gradient
+   ``s = Hw + c`` is the primal slack ``d~ - C~ z~`` for ``z~ = -(q~ + C~'w)``.
+3. *Active set with proximal steps.* A working set ``W`` of free dual variables is kept. Each
+   iteration takes a proximal step on the face ``{w_i = 0, i not in W}``::
+
+       (H_WW + eps I) w+_W = -c_W + eps w_W        (repeated R times, one factorization)
+
+   which is well posed for singular ``H_WW`` (the regularized matrix is positive definite,
+   and on a fixed face the iteration converges to a face minimizer; ``z`` only depends on
+   ``C~'w``, which is unique). The step ``w -> w + t (w+ - w)`` is cut at the first
+   inequality multiplier that would become negative (that index leaves ``W``), which keeps
+   the dual objective monotonically decreasing (so there is no cycling); after a full step
+   every violated primal constraint enters ``W``. The loop stops when the primal is feasible
+   to ``tol`` and ``|s_i| <= tol`` on every positive multiplier (complementarity);
+   stationarity holds by construction.
+4. *Infeasibility.* A primal-infeasible problem has an unbounded dual; ``w`` grows along a
+   Farkas ray (``C'w = 0``, ``d'w < 0``), which is detected and reported.
+
+The kernel is written for one problem: batch it with ``jax.vmap`` (all lanes then iterate as
+long as the slowest one) or use :func:`prioqp_jax.qp.batch.solve_qp_batch` for the fast
+batch-innermost path.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from prioqp_jax.qp.solution import QPSolution, QPStatus
+
+# Proximal regularization (relative to the unit-diagonal dual Hessian) and refinement steps.
+_EPS = {jnp.dtype("float64"): 1e-12, jnp.dtype("float32"): 1e-5}
+_TOL = {jnp.dtype("float64"): 1e-13, jnp.dtype("float32"): 2e-6}
+_REFINE = 3
+
+
+def default_tol(dtype) -> float:
+    """Default KKT tolerance (on the scaled problem) for ``dtype``."""
+    return _TOL.get(jnp.dtype(dtype), 1e-13 if jnp.dtype(dtype).itemsize >= 8 else 2e-6)
+
+
+def default_eps(dtype) -> float:
+    return _EPS.get(jnp.dtype(dtype), 1e-12 if jnp.dtype(dtype).itemsize >= 8 else 1e-5)
+
+
+def default_max_iter(m: int, p: int) -> int:
+    """Iteration cap: every constraint may enter and leave a few times."""
+    return 3 * (m + p) + 20
+
+
+class ScaledQP(NamedTuple):
+    """The problem after scaling (see module docstring); ``k = p + m`` rows, equalities first.
+
+    Attributes:
+        H: ``(k, k)`` dual Hessian ``C~ C~'``.
+        c: ``(k,)`` dual linear term ``d~ + C~ q~``.
+        Cq: ``(k,)`` ``C~ q~`` (so that ``d~ = c - Cq``).
+        C: ``(k, n)`` scaled rows ``C~``.
+        qt: ``(n,)`` scaled linear term ``q~``.
+        row_scale: ``(k,)`` norms used to normalize the rows (1 for zero rows).
+        sigma: scalar data scale.
+        is_eq: ``(k,)`` bool, equality rows.
+    """
+
+    H: jax.Array
+    c: jax.Array
+    Cq: jax.Array
+    C: jax.Array
+    qt: jax.Array
+    row_scale: jax.Array
+    sigma: jax.Array
+    is_eq: jax.Array
+
+
+# --------------------------------------------------------------------------------------------
+# small dense linear algebra, unrolled for small sizes (batched LAPACK on tiny matrices is slow)
+# --------------------------------------------------------------------------------------------
+_UNROLL_MAX = 40
+
+
+def cholesky(M: jax.Array) -> jax.Array:
+    """Lower Cholesky factor of a small SPD matrix ``M (k, k)``.
+
+    Column-by-column (left-looking) with static Python loops for ``k <= 40`` so that under
+    ``vmap`` it becomes a handful of fused elementwise kernels instead of batched LAPACK.
+    """
+    k = M.shape[-1]
+    if k > _UNROLL_MAX:
+        return jnp.linalg.cholesky(M)
+    cols = []
+    for j in range(k):
+        col = M[:, j]
+        for i in range(j):
+            col = col - cols[i] * cols[i][j]
+        piv = jnp.sqrt(col[j])
+        col = jnp.where(jnp.arange(k) >= j, col / piv, 0.0)
+        cols.append(col)
+    return jnp.stack(cols, axis=1)
+
+
+def cho_solve(L: jax.Array, r: jax.Array) -> jax.Array:
+    """Solve ``L L' x = r`` for ``L (k, k)`` lower triangular, ``r (k,)``."""
+    k = L.shape[-1]
+    if k > _UNROLL_MAX:
+        return jax.scipy.linalg.cho_solve((L, True), r)
+    # forward: L u = r
+    u = []
+    for i in range(k):
+        acc = r[i]
+        for j in range(i):
+            acc = acc - L[i, j] * u[j]
+        u.append(acc / L[i, i])
+    x = [None] * k
+    for i in reversed(range(k)):
+        acc = u[i]
+        for j in range(i + 1, k):
+            acc = acc - L[j, i] * x[j]
+        x[i] = acc / L[i, i]
+    return jnp.stack(x)
+
+
+# --------------------------------------------------------------------------------------------
+# scaling
+# --------------------------------------------------------------------------------------------
+def _hessian_factor(P: jax.Array):
+    """Returns ``(apply_inv_LT, ok)``: ``x -> L^{-T} x`` for ``P = L L'``, and a PD flag."""
+    if P.ndim == 1:
+        ok = jnp.all(P > 0)
+        sq = jnp.sqrt(jnp.where(P > 0, P, 1.0))
+        return sq, ok
+    L = jnp.linalg.cholesky(P)
+    ok = jnp.all(jnp.isfinite(L)) & jnp.all(jnp.diagonal(L) > 0)
+    L = jnp.where(ok, L, jnp.eye(P.shape[0], dtype=P.dtype))
+    return L, ok
+
+
+def _scale(Pf, q, C, d, is_eq) -> ScaledQP:
+    """Scale the problem (see module docstring). ``Pf`` is ``sqrt(p)`` or the Cholesky factor."""
+    if Pf.ndim == 1:
+        qt = q / Pf
+        Ct = C / Pf[None, :]
+    else:
+        qt = jax.scipy.linalg.solve_triangular(Pf, q, lower=True)
+        Ct = jax.scipy.linalg.solve_triangular(Pf, C.T, lower=True).T
+    r = jnp.sqrt(jnp.sum(Ct * Ct, axis=1))
+    r = jnp.where(r > 0, r, 1.0)
+    Ct = Ct / r[:, None]
+    dt = d / r
+    sigma = jnp.maximum(jnp.max(jnp.abs(qt), initial=0.0), jnp.max(jnp.abs(dt), initial=0.0))
+    sigma = jnp.where(sigma > 0, sigma, 1.0)
+    qt = qt / sigma
+    dt = dt / sigma
+    H = Ct @ Ct.T
+    Cq = Ct @ qt
+    return ScaledQP(H=H, c=dt + Cq, Cq=Cq, C=Ct, qt=qt, row_scale=r, sigma=sigma, is_eq=is_eq)
+
+
+# --------------------------------------------------------------------------------------------
+# the dual active-set loop on (H, c)
+# --------------------------------------------------------------------------------------------
+class _LoopState(NamedTuple):
+    w: jax.Array  # (k,) dual iterate (inequality part >= 0)
+    W: jax.Array  # (k,) bool working set
+    it: jax.Array  # int32
+    done: jax.Array  # bool: converged
+    infeasible: jax.Array  # bool: Farkas ray found
+
+
+def _converged(s, w, W, is_eq, tol):
+    # Roundoff in s = Hw + c grows with |w|: the tolerance is relative to the multipliers.
+    ulp = jnp.finfo(s.dtype).eps * 4 * s.shape[0]
+    tol = tol + ulp * jnp.max(jnp.abs(w), initial=0.0)
+    primal_ok = jnp.all(jnp.where(is_eq, jnp.abs(s) <= tol, s >= -tol))
+    comp_ok = jnp.all(jnp.where(W & (is_eq | (w > 0)), jnp.abs(s) <= tol, True))
+    return primal_ok & comp_ok
+
+
+def _farkas(w, s, c, Cq, is_eq, tol):
+    """``w`` (scaled) is a Farkas certificate: large, ``|C'w| ~ 0`` and ``d'w < 0``."""
+    wmax = jnp.max(jnp.abs(w), initial=0.0)
+    big = wmax > 1e6
+    wn = w / jnp.where(big, wmax, 1.0)
+    Hw = s - c  # H w
+    ctw = jnp.sqrt(jnp.maximum(jnp.dot(wn, Hw) / jnp.where(big, wmax, 1.0), 0.0))
+    dtw = jnp.dot(c - Cq, wn)
+    # For any feasible z~: 0 >= w'(C~z~ - d~) >= -|C~'w| |z~| - d~'w, so no feasible point
+    # has |z~| < -d~'w / |C~'w|; the data are scaled to O(1), so 1e4 is conclusive.
+    return big & (dtw < 0) & (-dtw > 1e4 * ctw)
+
+
+def dual_active_set(H, c, Cq, is_eq, w0, W0, *, eps, tol, max_iter):
+    """Run the proximal dual active-set loop. Returns ``(w, iterations, converged, infeasible)``.
+
+    Args:
+        H: ``(k, k)`` PSD dual Hessian.  c: ``(k,)``.  Cq: ``(k,)`` (infeasibility test).
+        is_eq: ``(k,)`` bool, free (equality) multipliers.  w0: ``(k,)`` start, ``W0`` bool.
+    """
+    k = H.shape[0]
+    idx = jnp.arange(k)
+    diag = idx[:, None] == idx[None, :]
+
+    def body(st: _LoopState) -> _LoopState:
+        w, W = st.w, st.W
+        both = W[:, None] & W[None, :]
+        M = jnp.where(both, H, 0.0) + jnp.where(diag, jnp.where(W, eps, 1.0)[:, None], 0.0)
+        L = cholesky(M)
+        wp = w
+        for _ in range(_REFINE):
+            wp = cho_solve(L, jnp.where(W, -c + eps * wp, 0.0))
+        dw = wp - w
+        neg = W & ~is_eq & (dw < 0)
+        ratio = jnp.where(neg, w / jnp.where(neg, -dw, 1.0), jnp.inf)
+        t = jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
+        full = t >= 1.0
+        block = neg & (ratio <= t) & ~full
+        w_new = jnp.where(block, 0.0, w + t * dw)
+        W_new = W & ~block
+        w_new = jnp.where(is_eq, w_new, jnp.where(W_new, jnp.maximum(w_new, 0.0), 0.0))
+        s = H @ w_new + c
+        viol = ~is_eq & ~W_new & (s < -tol)
+        W_new = jnp.where(full, W_new | viol, W_new)
+        done = full & _converged(s, w_new, W_new, is_eq, tol)
+        infeasible = ~done & _farkas(w_new, s, c, Cq, is_eq, tol)
+        # lanes that already stopped keep their state (matters under vmap)
+        keep = st.done | st.infeasible
+        return _LoopState(
+            w=jnp.where(keep, w, w_new),
+            W=jnp.where(keep, W, W_new),
+            it=jnp.where(keep, st.it, st.it + 1),
+            done=st.done | (~keep & done),
+            infeasible=st.infeasible | (~keep & infeasible),
+        )
+
+    def cond(st: _LoopState):
+        return (~st.done) & (~st.infeasible) & (st.it < max_iter)
+
+    s0 = H @ w0 + c
+    done0 = _converged(s0, w0, W0, is_eq, tol) & jnp.all(~W0 | is_eq | (w0 > 0))
+    W0 = W0 | (~is_eq & (s0 < -tol))
+    st = _LoopState(w0, W0, jnp.zeros((), jnp.int32), done0, jnp.zeros((), bool))
+    st = lax.while_loop(cond, body, st)
+    return st.w, st.it, st.done, st.infeasible
+
+
+# --------------------------------------------------------------------------------------------
+# public single-instance solver
+# --------------------------------------------------------------------------------------------
+def kkt_residual(P, q, G, h, A, b, z, y, nu):
+    """``max(|Pz + q + G'y + A'nu|_inf, |(Gz - h)_+|_inf, |Az - b|_inf, max |y_i (h - Gz)_i|)``."""
+    Pz = P * z if P.ndim == 1 else P @ z
+    stat = Pz + q + G.T @ y + A.T @ nu
+    slack = h - G @ z
+    res = jnp.max(jnp.abs(stat), initial=0.0)
+    res = jnp.maximum(res, jnp.max(jnp.maximum(-slack, 0.0), initial=0.0))
+    res = jnp.maximum(res, jnp.max(jnp.abs(A @ z - b), initial=0.0))
+    res = jnp.maximum(res, jnp.max(jnp.abs(y * slack), initial=0.0))
+    return res
+
+
+def solve_active_set(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, eps):
+    """Single-instance proximal dual active-set solve; arguments already validated.
+
+    Args:
+        P: ``(n,)`` or ``(n, n)``.  q: ``(n,)``.  G: ``(m, n)``.  h: ``(m,)``.
+        A: ``(p, n)``.  b: ``(p,)``.  y0_ineq: ``(m,)``, y0_eq: ``(p,)`` warm-start
+        multipliers (used when ``warm`` is True).
+    Returns:
+        :class:`QPSolution`.
+    """
+    n = q.shape[0]
+    m, p = G.shape[0], A.shape[0]
+    dtype = q.dtype
+    finite = (
+        jnp.all(jnp.isfinite(P))
+        & jnp.all(jnp.isfinite(q))
+        & jnp.all(jnp.isfinite(G))
+        & jnp.all(jnp.isfinite(h))
+        & jnp.all(jnp.isfinite(A))
+        & jnp.all(jnp.isfinite(b))
+    )
+    # Replace bad data by a trivial problem so that nothing downstream sees NaN/inf.
+    P_safe = jnp.where(finite, P, jnp.ones_like(P) if P.ndim == 1 else jnp.eye(n, dtype=dtype))
+    Pf, pd_ok = _hessian_factor(P_safe)
+    good = finite & pd_ok
+    if P.ndim == 1:
+        Pf = jnp.where(good, Pf, 1.0)
+    else:
+        Pf = jnp.where(good, Pf, jnp.eye(n, dtype=dtype))
+    q_s = jnp.where(good, q, 0.0)
+    C = jnp.concatenate([A, G], axis=0)
+    d = jnp.concatenate([b, h], axis=0)
+    C = jnp.where(good, C, 0.0)
+    d = jnp.where(good, d, 1.0)
+    is_eq = jnp.arange(p + m) < p
+
+    if p + m == 0:
+        zt = -q_s / Pf if P.ndim == 1 else -jax.scipy.linalg.solve_triangular(Pf, q_s, lower=True)
+        w = jnp.zeros((0,), dtype)
+        it = jnp.zeros((), jnp.int32)
+        conv = jnp.ones((), bool)
+        infeas = jnp.zeros((), bool)
+        sq = None
+    else:
+        sq = _scale(Pf, q_s, C, d, is_eq)
+        y0 = jnp.concatenate([y0_eq, y0_ineq])
+        y0 = jnp.where(jnp.isfinite(y0), y0, 0.0)
+        w0 = y0 * sq.row_scale / sq.sigma
+        w0 = jnp.where(is_eq, w0, jnp.maximum(w0, 0.0))
+        w0 = jnp.where(warm & good, w0, 0.0)
+        W0 = is_eq | (w0 > 0)
+        w, it, conv, infeas = dual_active_set(
+            sq.H, sq.c, sq.Cq, is_eq, w0, W0, eps=eps, tol=tol, max_iter=max_iter
+        )
+        zt = -(sq.qt + sq.C.T @ w) * sq.sigma
+
+    if P.ndim == 1:
+        z = zt / Pf
+    else:
+        z = jax.scipy.linalg.solve_triangular(Pf.T, zt, lower=False)
+    if sq is not None:
+        y = w * sq.sigma / sq.row_scale
+    else:
+        y = w
+    z = jnp.where(good, z, 0.0)
+    y = jnp.where(good, y, 0.0)
+    y_eq, y_ineq = y[:p], y[p:]
+    status = jnp.where(
+        ~finite,
+        QPStatus.NONFINITE_INPUT,
+        jnp.where(
+            ~pd_ok,
+            QPStatus.NOT_CONVEX,
+            jnp.where(
+                conv, QPStatus.SOLVED, jnp.where(infeas, QPStatus.PRIMAL_INFEASIBLE, QPStatus.MAX_ITER)
+            ),
+        ),
+    ).astype(jnp.int32)
+    res = kkt_residual(P_safe, q_s, jnp.where(good, G, 0.0), jnp.where(good, h, 1.0),
+                       jnp.where(good, A, 0.0), jnp.where(good, b, 0.0), z, y_ineq, y_eq)
+    return QPSolution(z=z, y_ineq=y_ineq, y_eq=y_eq, status=status,
+                      iterations=it.astype(jnp.int32), kkt_residual=res)

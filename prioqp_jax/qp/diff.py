@@ -1,0 +1,119 @@
+"""Implicit differentiation of a QP solution through its KKT conditions (a custom VJP).
+
+At a solution ``(z, y, nu)`` with active inequality set ``a = {i : y_i > 0}`` the KKT
+conditions that stay active under a small perturbation are
+
+    F1 = P z + q + G'y + A'nu = 0,     F2 = G_a z - h_a = 0,     F3 = A z - b = 0,
+
+(inactive multipliers stay 0). By the implicit function theorem the VJP of a cotangent
+``(gz, gy_a, gnu)`` is ``theta_bar = -(dF/dtheta)' w`` with ``w = K^{-1} g`` and the symmetric
+KKT matrix ``K = [[P, C_a'], [C_a, 0]]``, ``C_a = [A; G_a]``. With ``w = (wz, wa)``:
+
+    (C_a P^{-1} C_a') wa = C_a P^{-1} gz - gy_a,        wz = P^{-1} (gz - C_a' wa),
+    q_bar = -wz,   P_bar = -sym(wz z'),   G_bar = -(y wz' + wa_G z'),   h_bar = wa_G,
+    A_bar = -(nu wz' + wa_A z'),   b_bar = wa_A.
+
+Dependent active rows make ``C_a P^{-1} C_a'`` singular; the system is then solved on
+unit-diagonal scaling with a proximal regularization ``eps`` and iterative refinement from
+zero, which converges to the minimum-norm ``wa`` (the pseudo-inverse choice). The cost is one
+``k x k`` factorization and a few triangular solves: one iteration of the forward solver.
+Gradients are those of the piecewise-smooth solution map on the current active piece; at an
+active-set change (weakly active constraints) they are one of the one-sided derivatives.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from prioqp_jax.qp.active_set import cho_solve, cholesky
+from prioqp_jax.qp.solution import QPSolution
+
+
+def kkt_vjp(P, q, G, h, A, b, sol: QPSolution, gz, gy_ineq, gy_eq, *, eps, refine=3,
+            act_tol=0.0):
+    """Cotangents ``(P_bar, q_bar, G_bar, h_bar, A_bar, b_bar)`` of a QP solution.
+
+    Args:
+        P: ``(n,)`` or ``(n, n)``; q: ``(n,)``; G: ``(m, n)``; h: ``(m,)``; A: ``(p, n)``;
+            b: ``(p,)``: the problem data. sol: the solution.
+        gz: ``(n,)``, gy_ineq: ``(m,)``, gy_eq: ``(p,)``: output cotangents.
+        eps: proximal regularization of the reduced system. refine: refinement steps.
+        act_tol: a constraint is active when ``y_i > act_tol * max(1, |y|_inf)``.
+    """
+    p = A.shape[0]
+    z = sol.z
+    C = jnp.concatenate([A, G], axis=0)
+    y = jnp.concatenate([sol.y_eq, sol.y_ineq])
+    gy = jnp.concatenate([gy_eq, gy_ineq])
+    k = C.shape[0]
+    thr = act_tol * jnp.maximum(1.0, jnp.max(jnp.abs(sol.y_ineq), initial=0.0))
+    active = jnp.concatenate([jnp.ones((p,), bool), sol.y_ineq > thr])
+    if P.ndim == 1:
+        def pinv(v):
+            return v / P
+        CPi = C / P[None, :]
+    else:
+        Lp = jnp.linalg.cholesky(P)
+        def pinv(v):
+            return jax.scipy.linalg.cho_solve((Lp, True), v)
+        CPi = jax.scipy.linalg.cho_solve((Lp, True), C.T).T
+    if k == 0:
+        wa = jnp.zeros((0,), q.dtype)
+    else:
+        H = CPi @ C.T
+        r = jnp.sqrt(jnp.maximum(jnp.diagonal(H), 0.0))
+        r = jnp.where(r > 0, r, 1.0)
+        Ht = H / (r[:, None] * r[None, :])
+        rhs = (CPi @ gz - gy) / r
+        idx = jnp.arange(k)
+        both = active[:, None] & active[None, :]
+        M = jnp.where(both, Ht, 0.0) + jnp.where(
+            idx[:, None] == idx[None, :], jnp.where(active, eps, 1.0)[:, None], 0.0)
+        L = cholesky(M)
+        Hm = jnp.where(both, Ht, 0.0)
+        u = jnp.zeros((k,), q.dtype)
+        for _ in range(refine):
+            u = u + cho_solve(L, jnp.where(active, rhs - Hm @ u, 0.0))
+        wa = jnp.where(active, u / r, 0.0)
+    wz = pinv(gz - C.T @ wa)
+    q_bar = -wz
+    if P.ndim == 1:
+        P_bar = -wz * z
+    else:
+        P_bar = -0.5 * (jnp.outer(wz, z) + jnp.outer(z, wz))
+    C_bar = -(jnp.outer(y, wz) + jnp.outer(wa, z))
+    d_bar = wa
+    return P_bar, q_bar, C_bar[p:], d_bar[p:], C_bar[:p], d_bar[:p]
+
+
+def differentiable(forward, *, eps, act_tol=0.0):
+    """Wrap ``forward(P, q, G, h, A, b, y0_ineq, y0_eq) -> QPSolution`` with the KKT VJP.
+
+    The warm-start multipliers get zero cotangents (the solution does not depend on them).
+    """
+
+    @jax.custom_vjp
+    def solve(P, q, G, h, A, b, y0_ineq, y0_eq):
+        return forward(P, q, G, h, A, b, y0_ineq, y0_eq)
+
+    def fwd(P, q, G, h, A, b, y0_ineq, y0_eq):
+        sol = forward(P, q, G, h, A, b, y0_ineq, y0_eq)
+        return sol, (P, q, G, h, A, b, sol, y0_ineq, y0_eq)
+
+    def bwd(res, ct):
+        P, q, G, h, A, b, sol, y0_ineq, y0_eq = res
+        grads = kkt_vjp(P, q, G, h, A, b, sol, ct.z, ct.y_ineq, ct.y_eq, eps=eps,
+                        act_tol=act_tol)
+        # A failed solve has no meaningful derivative: return zeros rather than garbage.
+        ok = sol.status == 0
+        grads = tuple(jnp.where(ok, g, 0.0) for g in grads)
+        return grads + (jnp.zeros_like(y0_ineq), jnp.zeros_like(y0_eq))
+
+    solve.defvjp(fwd, bwd)
+    return solve
+
+
+__all__ = ["kkt_vjp", "differentiable", "partial"]

@@ -1,0 +1,197 @@
+"""solve_qp (active set) against DAQP/quadprog, statuses, validation, jit/vmap/loop agreement."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from prioqp_jax import QPSolution, QPStatus, solve_qp
+from prioqp_jax.qp.problems import controller_family, dense_family, reference_solve
+
+
+def _batched(fn=solve_qp, **kw):
+    return jax.jit(jax.vmap(lambda P, q, G, h, A, b: fn(P, q, G, h, A, b, **kw)))
+
+
+def _rel_err(z, x):
+    return np.abs(z - x).max() / max(1.0, np.abs(x).max())
+
+
+def _check_against_reference(batch, sol, solver="daqp", tol=1e-8):
+    z = np.asarray(sol.z)
+    st = np.asarray(sol.status)
+    errs = []
+    for k in range(batch.q.shape[0]):
+        x, ok = reference_solve(batch.P[k], batch.q[k], batch.G[k], batch.h[k],
+                                batch.A[k], batch.b[k], solver=solver)
+        assert ok, f"reference failed on problem {k}"
+        assert st[k] == QPStatus.SOLVED, f"problem {k}: {QPStatus.message(st[k])}"
+        errs.append(_rel_err(z[k], x))
+    errs = np.array(errs)
+    assert errs.max() < tol, f"max rel err {errs.max():.3g} (problem {errs.argmax()})"
+    return errs
+
+
+@pytest.mark.parametrize("N,M,speed", [(2, 2, False), (6, 4, False), (6, 4, True), (3, 8, False)])
+def test_controller_family_small_vs_daqp(N, M, speed):
+    rng = np.random.default_rng(N * 100 + M + speed)
+    batch = controller_family(rng, 300, N, M, speed_limits=speed)
+    sol = _batched()(*map(jnp.asarray, batch))
+    _check_against_reference(batch, sol)
+
+
+@pytest.mark.parametrize("diagonal", [True, False])
+def test_dense_vs_quadprog(diagonal):
+    rng = np.random.default_rng(1 + diagonal)
+    batch = dense_family(rng, 300, 8, 12, p=2, diagonal=diagonal)
+    sol = _batched()(*map(jnp.asarray, batch))
+    _check_against_reference(batch, sol, solver="quadprog")
+
+
+def test_result_is_named_pytree():
+    sol = solve_qp(jnp.ones(2), jnp.array([1.0, -1.0]), jnp.array([[1.0, 1.0]]), jnp.array([0.5]))
+    assert isinstance(sol, QPSolution)
+    assert sol.z.shape == (2,) and sol.y_ineq.shape == (1,) and sol.y_eq.shape == (0,)
+    assert sol.status.dtype == jnp.int32 and sol.iterations.dtype == jnp.int32
+    leaves = jax.tree_util.tree_leaves(sol)
+    assert len(leaves) == 6
+    assert int(sol.status) == QPStatus.SOLVED
+    # unconstrained minimizer (-1, 1) satisfies z1 + z2 <= 0.5
+    np.testing.assert_allclose(sol.z, [-1.0, 1.0], atol=1e-12)
+
+
+def test_status_messages():
+    for code in QPStatus:
+        assert isinstance(QPStatus.message(code), str) and len(QPStatus.message(code)) > 20
+    assert QPStatus.SOLVED == 0 and QPStatus.MAX_ITER == 1 and QPStatus.NONFINITE_INPUT == 2
+    assert "unknown" in QPStatus.message(99)
+
+
+def test_nonfinite_input_gives_status_and_finite_z():
+    P = jnp.ones(3)
+    G = jnp.eye(3)
+    f = jax.jit(solve_qp)
+    for bad in [("q", jnp.array([jnp.nan, 0.0, 1.0])), ("h", jnp.array([1.0, jnp.inf, 0.0]))]:
+        q = bad[1] if bad[0] == "q" else jnp.zeros(3)
+        h = bad[1] if bad[0] == "h" else jnp.ones(3)
+        sol = f(P, q, G, h)
+        assert int(sol.status) == QPStatus.NONFINITE_INPUT
+        assert np.all(np.isfinite(sol.z)) and np.all(np.isfinite(sol.y_ineq))
+        assert np.isfinite(float(sol.kkt_residual))
+
+
+def test_max_iter_gives_status_and_best_iterate():
+    rng = np.random.default_rng(5)
+    batch = dense_family(rng, 1, 10, 30)
+    args = [jnp.asarray(x[0]) for x in batch]
+    sol = solve_qp(*args, max_iter=1)
+    assert int(sol.status) == QPStatus.MAX_ITER
+    assert int(sol.iterations) == 1
+    assert np.all(np.isfinite(sol.z))
+    full = solve_qp(*args)
+    assert int(full.status) == QPStatus.SOLVED
+    assert float(full.kkt_residual) < float(sol.kkt_residual)
+
+
+def test_primal_infeasible_detected():
+    # z1 <= -1 and -z1 <= -1 (z1 >= 1): infeasible
+    G = jnp.array([[1.0, 0.0], [-1.0, 0.0]])
+    h = jnp.array([-1.0, -1.0])
+    sol = jax.jit(solve_qp)(jnp.ones(2), jnp.zeros(2), G, h)
+    assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE
+    assert np.all(np.isfinite(sol.z))
+    # an all-zero row with h < 0 (0 <= -1) is infeasible too
+    sol = jax.jit(solve_qp)(jnp.ones(2), jnp.zeros(2), jnp.zeros((1, 2)), jnp.array([-1.0]))
+    assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE
+
+
+def test_random_infeasible_agrees_with_daqp():
+    rng = np.random.default_rng(11)
+    batch = dense_family(rng, 400, 6, 10, diagonal=True, feasible=False)
+    sol = _batched()(*map(jnp.asarray, batch))
+    st = np.asarray(sol.status)
+    for k in range(400):
+        _, ok = reference_solve(batch.P[k], batch.q[k], batch.G[k], batch.h[k])
+        assert (st[k] == QPStatus.SOLVED) == ok, (k, st[k])
+        if not ok:
+            assert st[k] == QPStatus.PRIMAL_INFEASIBLE
+    assert np.all(np.isfinite(np.asarray(sol.z)))
+
+
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(P=np.ones(3)), "q"),
+        (dict(P=np.ones(2), q=np.zeros(2), G=np.ones((2, 3))), "G"),
+        (dict(P=np.ones(2), q=np.zeros(2), G=np.ones((2, 2)), h=np.ones(3)), "h"),
+        (dict(P=np.ones(3)), "P"),
+        (dict(P=np.array([1.0, 0.0])), "P"),
+        (dict(P=np.array([1.0, -2.0])), "P"),
+        (dict(P=np.array([[1.0, 2.0], [2.0, 1.0]])), "P"),
+        (dict(A=np.ones((1, 3)), b=np.ones(1)), "A"),
+        (dict(A=np.ones((1, 2)), b=np.ones(2)), "b"),
+    ],
+)
+def test_value_errors_name_the_argument(kw, match):
+    args = dict(P=np.ones(2), q=np.zeros(2), G=np.ones((2, 2)), h=np.ones(2), A=None, b=None)
+    if match == "q":
+        args["q"] = np.zeros(3)
+        args["P"] = np.ones(2)
+    args.update({k: v for k, v in kw.items()})
+    if match == "P" and kw["P"].shape == (3,):
+        args["P"] = np.ones(3)
+    with pytest.raises(ValueError, match=rf"\b{match}\b"):
+        solve_qp(**args)
+
+
+def test_value_error_before_tracing_under_jit_for_shapes():
+    with pytest.raises(ValueError, match="h"):
+        jax.jit(solve_qp)(jnp.ones(2), jnp.zeros(2), jnp.ones((2, 2)), jnp.ones(3))
+
+
+def test_nonpositive_hessian_inside_jit_is_a_status():
+    sol = jax.jit(solve_qp)(jnp.array([1.0, -1.0]), jnp.zeros(2), jnp.ones((1, 2)), jnp.ones(1))
+    assert int(sol.status) == QPStatus.NOT_CONVEX
+    assert np.all(np.isfinite(sol.z))
+
+
+def test_loop_vmap_jit_agree():
+    rng = np.random.default_rng(3)
+    batch = controller_family(rng, 4, 3, 3)
+    data = list(map(jnp.asarray, batch))
+    vm = jax.vmap(solve_qp)(*data)
+    jt = _batched()(*data)
+    for k in range(4):
+        one = jax.jit(solve_qp)(*[x[k] for x in data])
+        np.testing.assert_allclose(one.z, vm.z[k], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(one.z, jt.z[k], rtol=1e-12, atol=1e-12)
+
+
+def test_warm_start_is_exact_and_cheaper():
+    rng = np.random.default_rng(4)
+    batch = controller_family(rng, 200, 6, 4)
+    data = list(map(jnp.asarray, batch))
+    f = _batched()
+    cold = f(*data)
+    # a nearby problem: perturbed right-hand side
+    data2 = list(data)
+    data2[3] = data[3] + 1e-3 * jnp.asarray(rng.normal(size=batch.h.shape)) * (data[3] != 0)
+    warmf = jax.jit(jax.vmap(lambda P, q, G, h, A, b, s: solve_qp(P, q, G, h, A, b, init=s)))
+    warm = warmf(*data2, cold)
+    cold2 = f(*data2)
+    assert np.all(np.asarray(warm.status) == 0)
+    np.testing.assert_allclose(warm.z, cold2.z, rtol=1e-9, atol=1e-9)
+    assert np.asarray(warm.iterations).mean() < np.asarray(cold2.iterations).mean()
+    # warm start from the exact solution of the same problem: zero or one iteration
+    same = warmf(*data, cold)
+    assert np.asarray(same.iterations).max() <= 1
+
+
+def test_no_recompile_on_new_data():
+    f = jax.jit(solve_qp)
+    rng = np.random.default_rng(0)
+    b = dense_family(rng, 2, 4, 5, diagonal=True)
+    f(*[jnp.asarray(x[0]) for x in b])
+    n0 = f._cache_size()
+    f(*[jnp.asarray(x[1]) for x in b])
+    assert f._cache_size() == n0
