@@ -208,8 +208,16 @@ def double_integrator_setup(fvi: FVIConfig | None = None, box: float = 2.0) -> L
         StateFeatures(scale=box),
         NetworkConfig(hidden=(32, 32), out_dim=4, head="quadratic", scale=box * box, pd=1e-3),
     )
+    # dt = 0.05 with RK4: 1 s of closed loop per target, far less bias than Euler's O(dt).
     fvi = fvi or FVIConfig(
-        iterations=60, batch_size=1024, horizon=20, dt=0.01, fit_steps=30, rel_floor=1e-2
+        iterations=40,
+        batch_size=1024,
+        horizon=20,
+        dt=0.05,
+        fit_steps=60,
+        learning_rate=1e-2,
+        final_lr_fraction=3e-3,
+        rel_floor=1e-2,
     )
     cost = {"c": 0.0, "Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[1.0]], "box": box}
     return LearningSetup("double-integrator", net, problem, fvi, cost)
