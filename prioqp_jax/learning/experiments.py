@@ -306,11 +306,12 @@ def run_double_integrator(
     dt: float = 0.01,
     progress: bool = True,
     plot: bool = True,
+    **fvi_kw,
 ) -> dict:
     """Appendix A (Fig. 3): LQR vs min-norm (V = x'Px, V = learned J) vs the greedy policy.
 
     Trains the double-integrator value by FVI (keeping the parameters after each epoch in
-    `record_epochs`), simulates every controller from x0 with RK4 (step dt), and writes
+    `record_epochs`; `fvi_kw` override FVIConfig fields), simulates every controller from x0 with RK4 (step dt), and writes
     ``double_integrator.json`` (keys t, lqr, min_norm_exact, min_norm_learned, rl_policy,
     metrics, ...) and ``double_integrator.png`` to out_dir.
 
@@ -318,7 +319,7 @@ def run_double_integrator(
         the JSON dict.
     """
     fl = _float()
-    su = configure("double-integrator", seed, iterations)
+    su = configure("double-integrator", seed, iterations, **fvi_kw)
     epochs = sorted({int(e) for e in record_epochs if 1 <= int(e) <= su.fvi.iterations})
     if su.fvi.iterations not in epochs:
         epochs.append(su.fvi.iterations)
