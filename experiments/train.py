@@ -29,7 +29,7 @@ def main(argv=None) -> int:
     names = TASK_NAMES if args.task == "all" else (args.task,)
     summary = {n: train_task(n, args.out, seed=args.seed, iterations=args.epochs) for n in names}
     print(json.dumps(summary, indent=1))
-    print("total training time: %.1f s" % sum(s["wall_time_s"] for s in summary.values()))
+    print(f"total training time: {sum(s['wall_time_s'] for s in summary.values()):.1f} s")
     return 0
 
 

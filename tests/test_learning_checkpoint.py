@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from prioqp_jax.learning.checkpoint import MAGIC, load_checkpoint, save_checkpoint
+from prioqp_jax.learning.checkpoint import load_checkpoint, save_checkpoint
 from prioqp_jax.learning.networks import NetworkConfig, RadialFeatures, ValueNetwork
 from prioqp_jax.learning.tasks import PRETRAINED, load_pretrained
 
@@ -18,8 +18,16 @@ from prioqp_jax.learning.tasks import PRETRAINED, load_pretrained
 def saved(tmp_path):
     net = ValueNetwork(RadialFeatures(4.0, 0.01), NetworkConfig((8, 8), 4, "mixed", eps=1e-3))
     params = net.init(jax.random.PRNGKey(0), 1)
-    path = save_checkpoint(tmp_path / "g", net, params, task="go-to-goal", input_dim=1,
-                           fvi={"iterations": 3}, cost={"c": 0.25}, metrics={"x": 1.0})
+    path = save_checkpoint(
+        tmp_path / "g",
+        net,
+        params,
+        task="go-to-goal",
+        input_dim=1,
+        fvi={"iterations": 3},
+        cost={"c": 0.25},
+        metrics={"x": 1.0},
+    )
     return path, net, params
 
 

@@ -40,8 +40,14 @@ def test_closed_form_matches_solve_qp():
 
 
 def test_double_integrator_experiment(tmp_path):
-    r = run_double_integrator(tmp_path, iterations=10, record_epochs=(1, 4, 10),
-                              duration=6.0, progress=False, batch_size=512)
+    r = run_double_integrator(
+        tmp_path,
+        iterations=10,
+        record_epochs=(1, 4, 10),
+        duration=6.0,
+        progress=False,
+        batch_size=512,
+    )
     data = json.loads((tmp_path / "double_integrator.json").read_text())
     assert (tmp_path / "double_integrator.png").is_file()
     for k in ("t", "lqr", "min_norm_exact", "min_norm_learned", "rl_policy"):
@@ -63,8 +69,17 @@ def _parser():
 
 def test_cli_train_writes_a_loadable_checkpoint(tmp_path, capsys):
     args = _parser().parse_args(
-        ["train", "go-to-goal", "--out", str(tmp_path), "--epochs", "3", "--batch-size", "128",
-         "--quiet"]
+        [
+            "train",
+            "go-to-goal",
+            "--out",
+            str(tmp_path),
+            "--epochs",
+            "3",
+            "--batch-size",
+            "128",
+            "--quiet",
+        ]
     )
     assert args.func(args) == 0
     assert "final Bellman residual" in capsys.readouterr().out

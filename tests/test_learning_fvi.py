@@ -57,7 +57,7 @@ def test_bellman_target_of_riccati_value_is_a_fixed_point():
     errs = {}
     for integ in ("rk4", "euler"):
         cfg = dataclasses.replace(su.fvi, integrator=integ, dt=0.05, horizon=20)
-        y = jax.vmap(lambda x: bellman_target(QuadValue(), P, su.problem, cfg, x).target)(xs)
+        y = jax.vmap(lambda x, c=cfg: bellman_target(QuadValue(), P, su.problem, c, x).target)(xs)
         errs[integ] = float(np.max(np.abs(y - exact) / exact))
     assert errs["rk4"] < 1e-5
     assert errs["euler"] > 100 * errs["rk4"]
@@ -93,8 +93,9 @@ def test_config_validation():
 def test_small_training_run_converges_towards_riccati():
     su = double_integrator_setup()
     cfg = dataclasses.replace(su.fvi, iterations=12, batch_size=256, fit_steps=40)
-    res = train(su.net, su.problem, cfg, key=jax.random.PRNGKey(0), progress=False,
-                snapshot_at=(0, 12))
+    res = train(
+        su.net, su.problem, cfg, key=jax.random.PRNGKey(0), progress=False, snapshot_at=(0, 12)
+    )
     assert len(res.history["loss"]) == 12 and set(res.snapshots) == {0, 12}
     P = double_integrator_lqr().P
     xs = np.asarray(jax.random.uniform(jax.random.PRNGKey(9), (400, 2), minval=-2, maxval=2))

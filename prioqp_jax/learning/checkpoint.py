@@ -95,15 +95,6 @@ def features_from_dict(d: dict):
     raise ValueError(f"unknown feature kind {kind!r}")
 
 
-def feature_dim(features) -> int:
-    """Size d of the features (needed to rebuild the parameter template)."""
-    if isinstance(features, RadialFeatures):
-        return 1
-    if isinstance(features, EdgeFeatures):
-        return len(features.edges)
-    raise ValueError("feature_dim of StateFeatures depends on the state; store it in the header")
-
-
 def _jsonable(x):
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}

@@ -113,9 +113,7 @@ def add_subcommands(subparsers) -> None:
         default=None,
         help="FVI iterations (default: the task's setting, 40-60)",
     )
-    tr.add_argument(
-        "--batch-size", type=_positive_int, default=None, help="states per iteration"
-    )
+    tr.add_argument("--batch-size", type=_positive_int, default=None, help="states per iteration")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_train)
 

@@ -9,7 +9,8 @@
 
 The min-norm controller (paper eq. (minnorm)) has one constraint, so it is closed form:
 
-    u = -max(0, L_f0 V + sigma) (L_f1 V)' / ||L_f1 V||^2,   sigma = sqrt((L_f0 V)^2 + q ||L_f1 V||^2)
+    u = -max(0, L_f0 V + sigma) (L_f1 V)' / ||L_f1 V||^2,
+    sigma = sqrt((L_f0 V)^2 + q ||L_f1 V||^2)
 
 (0 where L_f1 V = 0); with V = J* this is exactly the LQR input (the HJB equation makes
 sigma = ||L_f1 J||^2 / 2 - L_f0 J).
@@ -311,7 +312,8 @@ def run_double_integrator(
     """Appendix A (Fig. 3): LQR vs min-norm (V = x'Px, V = learned J) vs the greedy policy.
 
     Trains the double-integrator value by FVI (keeping the parameters after each epoch in
-    `record_epochs`; `fvi_kw` override FVIConfig fields), simulates every controller from x0 with RK4 (step dt), and writes
+    `record_epochs`; `fvi_kw` override FVIConfig fields), simulates every controller
+    from x0 with RK4 (step dt), and writes
     ``double_integrator.json`` (keys t, lqr, min_norm_exact, min_norm_learned, rl_policy,
     metrics, ...) and ``double_integrator.png`` to out_dir.
 

@@ -308,7 +308,8 @@ def setup_for(name: str, fvi: FVIConfig | None = None) -> LearningSetup:
 def go_to_goal_exact_value(e, cost_constant=COST_CONSTANT, state_weight=GOAL_STATE_WEIGHT):
     """Exact J*(e) of c + a||e||^2 + ||u||^2 for a single integrator (NumPy, (..., 2) -> (...)).
 
-    Solves ||grad J||^2 / 4 = c + a r^2 radially: J = r sqrt(c + a r^2) + c/sqrt(a) asinh(sqrt(a/c) r).
+    Solves ||grad J||^2 / 4 = c + a r^2 radially:
+    J = r sqrt(c + a r^2) + c/sqrt(a) asinh(sqrt(a/c) r).
     """
     r = np.linalg.norm(np.asarray(e, float), axis=-1)
     c, a = float(cost_constant), float(state_weight)

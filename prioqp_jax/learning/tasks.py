@@ -42,7 +42,7 @@ def pretrained_available(names=("go-to-goal", "formation")) -> bool:
     return all(pretrained_path(n).is_file() for n in names)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_pretrained(name: str) -> Checkpoint:
     """The shipped checkpoint of `name`, validated (cached: loaded once per process)."""
     path = pretrained_path(name)
@@ -166,9 +166,7 @@ def learned_double_integrator_task(params=None, name: str = "double-integrator")
     """Appendix A's task: J = the learned value of q = x'x, R = 1; q(x) = x'x."""
     net, flax_params, cost = _resolve("double-integrator", params, 2)
     Q = tuple(map(tuple, np.asarray(cost.get("Q", np.eye(2)), float).tolist()))
-    return Task(
-        value_fn=net, state_cost_fn=QuadraticStateCost(Q), params=flax_params, name=name
-    )
+    return Task(value_fn=net, state_cost_fn=QuadraticStateCost(Q), params=flax_params, name=name)
 
 
 def hexagon_edges() -> tuple:
