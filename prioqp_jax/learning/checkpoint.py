@@ -209,7 +209,7 @@ def loads_checkpoint(blob: bytes, expect_task: str | None = None, name: str = "<
             features_from_dict(header["features"]), NetworkConfig.from_dict(header["network"])
         )
         dtype = jnp.dtype(header.get("param_dtype", "float32"))
-        template = net.init(jax.random.PRNGKey(0), int(header["input_dim"]), dtype)
+        template = _template(net, int(header["input_dim"]), dtype)
         state = serialization.msgpack_restore(payload)
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{where} has an invalid configuration: {err}") from err
@@ -229,14 +229,20 @@ def _match(template, state, where: str):
         )
     for k, tv in t_paths.items():
         sv = np.asarray(s_paths[k])
-        if sv.shape != np.shape(tv) or sv.dtype != np.asarray(tv).dtype:
+        if sv.shape != tuple(tv.shape) or sv.dtype != tv.dtype:
             raise ValueError(
                 f"{where}: parameter {k} has shape {sv.shape} {sv.dtype}, the configured "
-                f"network needs {np.shape(tv)} {np.asarray(tv).dtype}"
+                f"network needs {tuple(tv.shape)} {tv.dtype}"
             )
         if not np.all(np.isfinite(sv)):
             raise ValueError(f"{where}: parameter {k} is not finite")
     return jax.device_get(serialization.from_state_dict(template, state))
+
+
+def _template(net: ValueNetwork, input_dim: int, dtype):
+    # Shapes and dtypes only (jax.eval_shape): no weights are computed, so validating a
+    # checkpoint costs a trace, not an initialisation.
+    return jax.eval_shape(lambda k: net.init(k, input_dim, dtype), jax.random.PRNGKey(0))
 
 
 def _flatten(d, prefix=""):
@@ -252,7 +258,7 @@ def _flatten(d, prefix=""):
 
 def check_params(net: ValueNetwork, params, input_dim: int, what: str = "params"):
     """Raise ValueError unless `params` fit `net` (same tree, shapes); returns them."""
-    template = net.init(jax.random.PRNGKey(0), input_dim, jnp.float32)
+    template = _template(net, input_dim, jnp.float32)
     try:
         state = serialization.to_state_dict(jax.device_get(params))
     except Exception as err:
@@ -261,6 +267,6 @@ def check_params(net: ValueNetwork, params, input_dim: int, what: str = "params"
     if set(t_paths) != set(s_paths):
         raise ValueError(f"{what} do not match the network's parameter tree")
     for k, tv in t_paths.items():
-        if np.shape(s_paths[k]) != np.shape(tv):
-            raise ValueError(f"{what}: {k} has shape {np.shape(s_paths[k])}, need {np.shape(tv)}")
+        if np.shape(s_paths[k]) != tuple(tv.shape):
+            raise ValueError(f"{what}: {k} has shape {np.shape(s_paths[k])}, need {tv.shape}")
     return params
