@@ -8,6 +8,8 @@ Public API:
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
 import jax
@@ -144,10 +146,21 @@ def solve_qp(P, q, G, h, A=None, b=None, *, method: str = "active_set",
         y0_eq = jnp.zeros((p,), dtype)
 
     if method == "active_set":
-        tol = _as.default_tol(dtype) if tol is None else tol
-        eps = _as.default_eps(dtype)
+        tol = _as.default_tol(dtype) if tol is None else float(tol)
         max_iter = _as.default_max_iter(m, p) if max_iter is None else int(max_iter)
+    else:
+        is64 = jnp.dtype(dtype).itemsize >= 8
+        tol = (1e-6 if is64 else 1e-4) if tol is None else float(tol)
+        max_iter = 4000 if max_iter is None else int(max_iter)
+    return _solve(P, q, G, h, A, b, y0_ineq, y0_eq, method=method, warm=warm,
+                  max_iter=max_iter, tol=tol)
 
+
+@partial(jax.jit, static_argnames=("method", "warm", "max_iter", "tol"))
+def _solve(P, q, G, h, A, b, y0_ineq, y0_eq, *, method, warm, max_iter, tol):
+    # jitted so that eager calls run as one compiled program (inlined under an outer jit).
+    eps = _as.default_eps(q.dtype)
+    if method == "active_set":
         def forward(P, q, G, h, A, b, yi, ye):
             return _as.solve_active_set(P, q, G, h, A, b, yi, ye, warm,
                                         max_iter=max_iter, tol=tol, eps=eps)
@@ -156,14 +169,10 @@ def solve_qp(P, q, G, h, A=None, b=None, *, method: str = "active_set",
     else:
         from prioqp_jax.qp.osqp import solve_osqp
 
-        is64 = jnp.dtype(dtype).itemsize >= 8
-        tol = (1e-6 if is64 else 1e-4) if tol is None else tol
-        max_iter = 4000 if max_iter is None else int(max_iter)
-
         def forward(P, q, G, h, A, b, yi, ye):
             return solve_osqp(P, q, G, h, A, b, yi, ye, warm, max_iter=max_iter, tol=tol)
 
-        fn = _differentiable(forward, eps=_as.default_eps(dtype), act_tol=float(np.sqrt(tol)))
+        fn = _differentiable(forward, eps=eps, act_tol=float(np.sqrt(tol)))
     return fn(P, q, G, h, A, b, y0_ineq, y0_eq)
 
 

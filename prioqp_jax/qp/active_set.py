@@ -96,48 +96,42 @@ class ScaledQP(NamedTuple):
 # --------------------------------------------------------------------------------------------
 # small dense linear algebra, unrolled for small sizes (batched LAPACK on tiny matrices is slow)
 # --------------------------------------------------------------------------------------------
-_UNROLL_MAX = 40
+_UNROLL_MAX = 0  # compile time grows fast with unrolling; the batch path unrolls instead
 
 
 def cholesky(M: jax.Array) -> jax.Array:
     """Lower Cholesky factor of a small SPD matrix ``M (k, k)``.
 
-    Column-by-column (left-looking) with static Python loops for ``k <= 40`` so that under
-    ``vmap`` it becomes a handful of fused elementwise kernels instead of batched LAPACK.
+    Left-looking, one matrix-vector product per column: under ``vmap`` this stays a few
+    fused kernels per column instead of batched LAPACK calls (about 10x slower on tiny
+    matrices), and the program size grows linearly in ``k`` (unrolled for ``k <= 16``).
     """
     k = M.shape[-1]
-    if k > _UNROLL_MAX:
-        return jnp.linalg.cholesky(M)
-    cols = []
-    for j in range(k):
-        col = M[:, j]
-        for i in range(j):
-            col = col - cols[i] * cols[i][j]
+    rows = jnp.arange(k)
+
+    def step(j, L):
+        col = M[:, j] - L @ L[j, :]  # columns >= j of L are still zero
         piv = jnp.sqrt(col[j])
-        col = jnp.where(jnp.arange(k) >= j, col / piv, 0.0)
-        cols.append(col)
-    return jnp.stack(cols, axis=1)
+        return L.at[:, j].set(jnp.where(rows >= j, col / piv, 0.0))
+
+    return lax.fori_loop(0, k, step, jnp.zeros_like(M), unroll=k <= _UNROLL_MAX)
 
 
 def cho_solve(L: jax.Array, r: jax.Array) -> jax.Array:
     """Solve ``L L' x = r`` for ``L (k, k)`` lower triangular, ``r (k,)``."""
     k = L.shape[-1]
-    if k > _UNROLL_MAX:
-        return jax.scipy.linalg.cho_solve((L, True), r)
-    # forward: L u = r
-    u = []
-    for i in range(k):
-        acc = r[i]
-        for j in range(i):
-            acc = acc - L[i, j] * u[j]
-        u.append(acc / L[i, i])
-    x = [None] * k
-    for i in reversed(range(k)):
-        acc = u[i]
-        for j in range(i + 1, k):
-            acc = acc - L[j, i] * x[j]
-        x[i] = acc / L[i, i]
-    return jnp.stack(x)
+    unroll = k <= _UNROLL_MAX
+
+    def fwd(i, u):  # L u = r; entries >= i of u are still zero
+        return u.at[i].set((r[i] - L[i, :] @ u) / L[i, i])
+
+    u = lax.fori_loop(0, k, fwd, jnp.zeros_like(r), unroll=unroll)
+
+    def bwd(t, x):  # L' x = u, i = k-1..0; entries <= i of x are still zero
+        i = k - 1 - t
+        return x.at[i].set((u[i] - L[:, i] @ x) / L[i, i])
+
+    return lax.fori_loop(0, k, bwd, jnp.zeros_like(r), unroll=unroll)
 
 
 # --------------------------------------------------------------------------------------------
@@ -199,14 +193,15 @@ def _converged(s, w, W, is_eq, tol):
 def _farkas(w, s, c, Cq, is_eq, tol):
     """``w`` (scaled) is a Farkas certificate: large, ``|C'w| ~ 0`` and ``d'w < 0``."""
     wmax = jnp.max(jnp.abs(w), initial=0.0)
-    big = wmax > 1e6
+    big = wmax > 1e10
     wn = w / jnp.where(big, wmax, 1.0)
     Hw = s - c  # H w
     ctw = jnp.sqrt(jnp.maximum(jnp.dot(wn, Hw) / jnp.where(big, wmax, 1.0), 0.0))
     dtw = jnp.dot(c - Cq, wn)
     # For any feasible z~: 0 >= w'(C~z~ - d~) >= -|C~'w| |z~| - d~'w, so no feasible point
-    # has |z~| < -d~'w / |C~'w|; the data are scaled to O(1), so 1e4 is conclusive.
-    return big & (dtw < 0) & (-dtw > 1e4 * ctw)
+    # has |z~| < -d~'w / |C~'w|; the data are scaled to O(1), so 1e8 is conclusive (a
+    # feasible point would need |z~| > 1e8, beyond what float64 resolves anyway).
+    return big & (dtw < 0) & (-dtw > 1e8 * ctw)
 
 
 def dual_active_set(H, c, Cq, is_eq, w0, W0, *, eps, tol, max_iter):
@@ -261,6 +256,37 @@ def dual_active_set(H, c, Cq, is_eq, w0, W0, *, eps, tol, max_iter):
     st = _LoopState(w0, W0, jnp.zeros((), jnp.int32), done0, jnp.zeros((), bool))
     st = lax.while_loop(cond, body, st)
     return st.w, st.it, st.done, st.infeasible
+
+
+def polish(sq: ScaledQP, w, eps, steps=3):
+    """Primal iterative refinement on the final face; returns ``(z~, w)`` (scaled units).
+
+    The dual loop measures slacks through ``Hw + c``, whose rounding error is that of the
+    Gram matrix ``H = C~C~'`` (condition number squared). Here the slack is recomputed from
+    ``z~`` directly, ``s = d~ - C~z~``, and corrected with the regularized face factor,
+    ``w <- w - (H_WW + eps I)^{-1} s_W``, ``z~ <- -(q~ + C~'w)`` incrementally; this brings
+    the error in ``z`` down to the conditioning of the active rows themselves.
+    """
+    is_eq = sq.is_eq
+    k = w.shape[0]
+    idx = jnp.arange(k)
+    W = is_eq | (w > 0)
+    M = jnp.where(W[:, None] & W[None, :], sq.H, 0.0) + jnp.where(
+        idx[:, None] == idx[None, :], jnp.where(W, eps, 1.0)[:, None], 0.0)
+    L = cholesky(M)
+    dt = sq.c - sq.Cq
+    zt = -(sq.qt + sq.C.T @ w)
+    for _ in range(steps):
+        s = dt - sq.C @ zt
+        dw = cho_solve(L, jnp.where(W, -s, 0.0))
+        zt = zt - sq.C.T @ dw
+        w = w + dw
+    w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
+    # final scaled KKT error measured on z~ itself (used to flag INACCURATE results)
+    s = dt - sq.C @ zt
+    err = jnp.max(jnp.where(is_eq, jnp.abs(s), jnp.maximum(-s, 0.0)), initial=0.0)
+    err = jnp.maximum(err, jnp.max(jnp.where(~is_eq & (w > 0), jnp.abs(s), 0.0), initial=0.0))
+    return zt, w, err
 
 
 # --------------------------------------------------------------------------------------------
@@ -320,6 +346,7 @@ def solve_active_set(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, e
         it = jnp.zeros((), jnp.int32)
         conv = jnp.ones((), bool)
         infeas = jnp.zeros((), bool)
+        perr = jnp.zeros((), dtype)
         sq = None
     else:
         sq = _scale(Pf, q_s, C, d, is_eq)
@@ -332,7 +359,8 @@ def solve_active_set(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, e
         w, it, conv, infeas = dual_active_set(
             sq.H, sq.c, sq.Cq, is_eq, w0, W0, eps=eps, tol=tol, max_iter=max_iter
         )
-        zt = -(sq.qt + sq.C.T @ w) * sq.sigma
+        zt, w, perr = polish(sq, w, eps)
+        zt = zt * sq.sigma
 
     if P.ndim == 1:
         z = zt / Pf
@@ -352,7 +380,9 @@ def solve_active_set(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, e
             ~pd_ok,
             QPStatus.NOT_CONVEX,
             jnp.where(
-                conv, QPStatus.SOLVED, jnp.where(infeas, QPStatus.PRIMAL_INFEASIBLE, QPStatus.MAX_ITER)
+                conv,
+                jnp.where(perr <= 1e3 * tol, QPStatus.SOLVED, QPStatus.INACCURATE),
+                jnp.where(infeas, QPStatus.PRIMAL_INFEASIBLE, QPStatus.MAX_ITER),
             ),
         ),
     ).astype(jnp.int32)

@@ -144,7 +144,7 @@ def reference_solve(P, q, G, h, A=None, b=None, solver="daqp"):
             x, _, flag, _ = daqp.solve(H, q.astype(np.float64),
                                        np.ascontiguousarray(G, dtype=np.float64),
                                        h.astype(np.float64), primal_tol=1e-12)
-        return np.asarray(x), flag == 1
+        return np.asarray(x), flag in (1, 2)
     import quadprog
 
     keep = np.any(G != 0, axis=1)  # quadprog rejects all-zero rows (0 <= h is trivially true)
@@ -158,3 +158,73 @@ def reference_solve(P, q, G, h, A=None, b=None, solver="daqp"):
     except ValueError:
         return np.full(q.shape, np.nan), False
     return x, True
+
+
+def _objective_ld(P, q, z):
+    L = np.longdouble
+    z = z.astype(L)
+    Pz = P.astype(L) * z if P.ndim == 1 else P.astype(L) @ z
+    return 0.5 * np.sum(z * Pz) + np.sum(q.astype(L) * z)
+
+
+def _violation_ld(G, h, A, b, z):
+    L = np.longdouble
+    z = z.astype(L)
+    v = np.max(G.astype(L) @ z - h.astype(L), initial=0.0)
+    if A is not None and A.shape[0]:
+        v = max(v, np.max(np.abs(A.astype(L) @ z - b.astype(L))))
+    return float(v)
+
+
+def compare_to_reference(batch: QPBatch, z, status=None, *, tol=1e-8, solver="daqp"):
+    """Compare solutions ``z (B, n)`` with DAQP/quadprog (fallback) problem by problem.
+
+    A problem *agrees* when ``|z - z_ref|_inf <= tol * max(1, |z_ref|_inf)``. On
+    ill-conditioned problems (tiny ``l`` with dependent rows) the references themselves are
+    only accurate to ~1e-8; a disagreement is *certified* when, in extended precision, our
+    ``z`` is at least as feasible (violation <= 1e-12 scale) and its objective is not larger
+    than the reference's (then ours is the better point of the two).
+
+    Returns a dict: n, agree, certified, disagree, ref_failed, flagged (reference solved it
+    but our status is not SOLVED), max_err (over agreeing and
+    certified problems), worst (index of the largest error), errs (array, NaN where the
+    reference failed).
+    """
+    z = np.asarray(z, dtype=np.float64)
+    B = z.shape[0]
+    errs = np.full(B, np.nan)
+    agree = cert = dis = failed = flagged = 0
+    bad = []
+    for k in range(B):
+        A = batch.A[k] if batch.A.shape[1] else None
+        b = batch.b[k] if batch.A.shape[1] else None
+        x, ok = reference_solve(batch.P[k], batch.q[k], batch.G[k], batch.h[k], A, b, solver)
+        if not ok:
+            other = "quadprog" if solver == "daqp" else "daqp"
+            x, ok = reference_solve(batch.P[k], batch.q[k], batch.G[k], batch.h[k], A, b, other)
+        if not ok:
+            failed += 1
+            continue
+        if status is not None and int(status[k]) != 0:
+            flagged += 1  # we did not claim SOLVED (e.g. INACCURATE): reported, not compared
+            continue
+        scale = max(1.0, np.abs(x).max())
+        e = np.abs(z[k] - x).max() / scale
+        errs[k] = e
+        if e <= tol:
+            agree += 1
+            continue
+        f_ours = _objective_ld(batch.P[k], batch.q[k], z[k])
+        f_ref = _objective_ld(batch.P[k], batch.q[k], x)
+        v_ours = _violation_ld(batch.G[k], batch.h[k], A, b, z[k])
+        gscale = max(1.0, np.abs(batch.G[k]).max(), np.abs(batch.h[k]).max())
+        if v_ours <= 1e-12 * gscale and f_ours <= f_ref + 1e-13 * max(1.0, abs(float(f_ref))):
+            cert += 1
+        else:
+            dis += 1
+            bad.append(k)
+    return dict(n=B, agree=agree, certified=cert, disagree=dis, ref_failed=failed,
+                flagged=flagged,
+                max_err=float(np.nanmax(errs)) if np.isfinite(errs).any() else 0.0,
+                worst=int(np.nanargmax(errs)) if np.isfinite(errs).any() else -1,
+                bad=bad, errs=errs)

@@ -19,6 +19,7 @@ class QPStatus(enum.IntEnum):
     NONFINITE_INPUT = 2
     PRIMAL_INFEASIBLE = 3
     NOT_CONVEX = 4
+    INACCURATE = 5
 
     @classmethod
     def message(cls, code) -> str:
@@ -46,6 +47,12 @@ _MESSAGES = {
         "the constraints Gz <= h, Az = b admit no solution (a Farkas certificate was "
         "found: multipliers grew without bound). z is the last iterate. Relax the "
         "constraints (e.g. add slack variables) or check h and b."
+    ),
+    QPStatus.INACCURATE: (
+        "converged, but the KKT conditions hold only to a loose tolerance: the problem is "
+        "ill-conditioned (huge multipliers, e.g. slacks of order 1/l^levels or nearly "
+        "parallel active rows), so z may be off in its trailing digits (see kkt_residual). "
+        "Rescale the problem, use float64, or bound the slack variables."
     ),
     QPStatus.NOT_CONVEX: (
         "P is not positive definite (a non-positive diagonal entry or a failed Cholesky "
