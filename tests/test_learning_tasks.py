@@ -83,7 +83,8 @@ def test_formation_task_is_a_clf_candidate():
     assert abs(g @ rot) < 1e-6 * np.linalg.norm(g) * np.linalg.norm(rot)
     # finite differences
     h = 1e-6
-    fd = np.array([(task.value(x + h * e) - task.value(x - h * e)) / (2 * h) for e in np.eye(12)])
+    value = jax.jit(task.value)
+    fd = np.array([(value(x + h * e) - value(x - h * e)) / (2 * h) for e in np.eye(12)])
     np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6 * np.abs(g).max())
 
 
