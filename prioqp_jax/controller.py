@@ -20,6 +20,17 @@ energy and a quadratic goal distance are comparable and the priorities in K mean
 say. With `normalize_rows=False`, lambda_i = task.lam(x) (1 by default: V = J, raw rows).
 We divide sigma_i by lambda_i together with the Lie derivatives, i.e. we scale the whole
 inequality; for lambda_i = 1 this is exactly the paper's row.
+
+Rate limit. Sontag's term asks for a decrease rate sigma_i / lambda_i (= sqrt(q_i) for a
+driftless system with normalized rows) that grows without bound away from the goal, while
+real robots have a speed limit. A row that no admissible input can meet forces a slack on a
+*top-priority* task, and K then forces every lower task's slack up by 1/l per level: the
+QP's numbers span l^-levels (1e7 for the paper's stacks) and the winners lose their rate.
+`rate_limit = r` saturates the demanded rate smoothly, sigma_i / lambda_i ->
+r tanh(sigma_i / (lambda_i r)): unchanged near the goal (so the CLF's local rate and the
+equivalence with the optimal controller hold there), bounded by r far from it. With
+normalized rows and r at most the speed limit, every task alone is feasible, and slacks
+appear only where tasks truly conflict, which is what the priorities arbitrate.
 """
 
 from __future__ import annotations
@@ -49,6 +60,8 @@ class ControllerConfig:
         normalize_rows: scale each task row by ||L_f1 J_i|| (see the module docstring).
         row_eps: floor on the row norm used in that scaling, so a task sitting exactly at
             its goal (grad J = 0) gives the harmless row 0 <= delta_i.
+        rate_limit: saturate the demanded decrease rate at this value (see the module
+            docstring), or None for the paper's unbounded sigma_i / lambda_i.
         solver_method: passed to `solve_qp` as `method`.
         solver_options: extra keyword arguments for `solve_qp`, as a tuple of pairs.
     """
@@ -57,6 +70,7 @@ class ControllerConfig:
     speed_limit: float | None = None
     normalize_rows: bool = True
     row_eps: float = 1e-9
+    rate_limit: float | None = None
     solver_method: str = "active_set"
     solver_options: tuple = ()
 
@@ -65,6 +79,8 @@ class ControllerConfig:
             raise ValueError(f"dynamics must be a ControlAffine system, got {self.dynamics!r}")
         if self.speed_limit is not None and not float(self.speed_limit) > 0:
             raise ValueError(f"speed_limit must be positive or None, got {self.speed_limit}")
+        if self.rate_limit is not None and not float(self.rate_limit) > 0:
+            raise ValueError(f"rate_limit must be positive or None, got {self.rate_limit}")
         if not self.row_eps > 0:
             raise ValueError(f"row_eps must be positive, got {self.row_eps}")
 
@@ -159,7 +175,10 @@ def task_rows(
     if config.normalize_rows:
         lam = lam * jnp.sqrt(lf1_sq + config.row_eps**2)
     a = lf1 / lam[:, None]
-    b = -(lf0 + sigma) / lam
+    rate = sigma / lam
+    if config.rate_limit is not None:
+        rate = config.rate_limit * jnp.tanh(rate / config.rate_limit)
+    b = -lf0 / lam - rate
     if task_mask is not None:
         task_mask = jnp.asarray(task_mask, dtype=x.dtype)
         a = a * task_mask[:, None]

@@ -127,7 +127,9 @@ def hexagon_problem(
         kappa=jnp.asarray(settings.kappa, dtype),
     )
     controller = ControllerConfig(
-        dynamics=single_integrator_team(NUM_ROBOTS), speed_limit=settings.speed_limit
+        dynamics=single_integrator_team(NUM_ROBOTS),
+        speed_limit=settings.speed_limit,
+        rate_limit=settings.speed_limit,
     )
     config = SimConfig(
         controller=controller,

@@ -1,0 +1,87 @@
+"""The closed loop: scan rollouts, vmapped teams, and no recompilation on data changes."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from prioqp_jax.controller import ControllerConfig, prioritized_control
+from prioqp_jax.dynamics import single_integrator_team
+from prioqp_jax.priority import make_schedule
+from prioqp_jax.simulate import Scenario, SimConfig, _simulate_jit, simulate, simulate_batch
+from prioqp_jax.simulate import stack_scenarios
+from prioqp_jax.tasks import formation_task, go_to_goal_task, hexagon_weights
+
+STACKS = [(0.0, [[1, 2, 3], [0]]), (0.05, [[0], [1, 2, 3]]), (0.1, [[0], [1], [2, 3]])]
+
+
+def scenario(seed=0, goals=None, stacks=STACKS, kappa=10.0):
+    rng = np.random.default_rng(seed)
+    goals = rng.uniform(-2, 2, (3, 2)) if goals is None else goals
+    tasks = (formation_task(hexagon_weights()),) + tuple(
+        go_to_goal_task(j, jnp.asarray(goals[j]), 6) for j in range(3)
+    )
+    return Scenario(
+        x0=jnp.asarray(rng.uniform(-2, 2, 12)),
+        tasks=tasks,
+        schedule=make_schedule(stacks, 4, 1e-3, num_rows=3, dtype=jnp.float64),
+        kappa=jnp.asarray(kappa),
+    )
+
+
+CONFIG = SimConfig(
+    controller=ControllerConfig(single_integrator_team(6), speed_limit=0.5, rate_limit=0.5),
+    dt=0.01,
+    num_steps=15,
+    record_every=5,
+)
+
+
+def python_loop(sc, config):
+    """The same closed loop written as a plain Python loop over steps."""
+    control = jax.jit(prioritized_control, static_argnums=0)
+    x, qp = sc.x0, None
+    xs = [x]
+    for k in range(config.num_steps):
+        K, mask = sc.schedule.at(jnp.asarray(k * config.dt))
+        out = control(config.controller, x, sc.tasks, K, sc.kappa, mask, qp)
+        qp = out.qp
+        x = x + config.dt * out.u
+        xs.append(x)
+    return np.stack(xs)
+
+
+def test_scan_matches_a_python_loop_and_records_frames():
+    sc = scenario()
+    traj = simulate(sc, CONFIG)
+    ref = python_loop(sc, CONFIG)
+    assert traj.x.shape == (4, 12) and traj.values.shape == (4, 4)
+    np.testing.assert_allclose(traj.t, [0.0, 0.05, 0.1, 0.15], atol=1e-12)
+    np.testing.assert_allclose(traj.x, ref[::5], atol=1e-8)
+    assert int(traj.failed_steps) == 0
+    np.testing.assert_allclose(traj.values[0], [t.value(sc.x0) for t in sc.tasks], rtol=1e-10)
+
+
+def test_vmap_over_teams_matches_single_rollouts_and_does_not_recompile():
+    scs = [scenario(seed=s, kappa=k) for s, k in [(1, 1.0), (2, 10.0), (3, 100.0)]]
+    batch = simulate_batch(stack_scenarios(scs), CONFIG)
+    assert batch.x.shape == (3, 4, 12)
+    for b, sc in enumerate(scs):
+        single = simulate(sc, CONFIG)
+        np.testing.assert_allclose(batch.x[b], single.x, atol=1e-8)
+    swapped = [(0.0, [[0], [1, 2, 3]]), (0.02, [[2], [0, 1, 3]]), (0.07, [[1, 2, 3], [0]])]
+    other = [scenario(seed=s, stacks=swapped) for s in (4, 5, 6)]
+    simulate_batch(stack_scenarios(other), CONFIG)
+    assert simulate_batch._cache_size() == 1
+
+
+def test_switching_the_stack_or_moving_a_goal_does_not_recompile():
+    config = dataclasses.replace(CONFIG, num_steps=10, record_every=10)
+    before = _simulate_jit._cache_size()
+    a = simulate(scenario(0), config)
+    b = simulate(scenario(0, goals=np.array([[3.0, 3.0], [-3.0, 3.0], [0.0, -3.0]])), config)
+    swapped = [(0.0, [[0], [1], [2, 3]]), (0.02, [[2], [0, 1, 3]]), (0.04, [[3], [2]])]
+    c = simulate(scenario(0, stacks=swapped), config)
+    assert _simulate_jit._cache_size() == before + 1
+    assert not np.allclose(a.x, b.x) and not np.allclose(a.x, c.x)
