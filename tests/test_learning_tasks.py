@@ -97,3 +97,20 @@ def test_bad_arguments():
         learned_go_to_goal_task(7, jnp.zeros(2), 6)
     with pytest.raises(ValueError, match="expected 'formation'"):
         learned_formation_task(params=load_pretrained("go-to-goal"))
+
+
+def test_hexagon_phase_outcomes_with_learned_tasks():
+    # Must show: the paper's three phases on the shipped learned value functions (dt = 5 ms
+    # instead of the reference 1 ms to keep the test short; same outcomes).
+    from prioqp_jax.scenarios import HexagonSettings, run_hexagon
+
+    r = run_hexagon(HexagonSettings(value_functions="learned", dt=0.005, record_every=10))
+    assert r["failed_steps"] == 0
+    p1, p2, p3 = r["phases"]
+    # goals above the formation: the three goals are reached, the formation is not made
+    assert max(p1["goal_distance"]) < 0.05 and p1["worst_edge_error"] > 1.0
+    # formation above the goals: formation made, goals abandoned
+    assert p2["worst_edge_error"] < 0.05 and min(p2["goal_distance"]) > 1.0
+    # formation > goal 1 > goals 2, 3: the formation translates to goal 1
+    assert p3["worst_edge_error"] < 0.05 and p3["goal_distance"][0] < 0.05
+    assert min(p3["goal_distance"][1:]) > 1.0
