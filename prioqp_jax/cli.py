@@ -9,9 +9,15 @@ Bad arguments exit with status 2 and a one-line message on stderr.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
+
+
+#: Modules that add their own subcommands: each defines add_subcommands(subparsers), and
+#: each subcommand sets `func(args) -> int` (raising ValueError on bad input).
+_COMMAND_MODULES = ("prioqp_jax.learning.commands",)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -121,12 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="steps between recorded frames (default 50)")
     hx.set_defaults(func=_cmd_hexagon)
 
-    try:
-        from prioqp_jax.learning import commands as learning_commands
-    except ImportError:
-        learning_commands = None
-    if learning_commands is not None:
-        learning_commands.add_subcommands(sub)
+    for name in _COMMAND_MODULES:
+        importlib.import_module(name).add_subcommands(sub)
     return parser
 
 
