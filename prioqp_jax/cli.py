@@ -17,7 +17,7 @@ from pathlib import Path
 
 #: Modules that add their own subcommands: each defines add_subcommands(subparsers), and
 #: each subcommand sets `func(args) -> int` (raising ValueError on bad input).
-_COMMAND_MODULES = ("prioqp_jax.learning.commands",)
+_COMMAND_MODULES = ("prioqp_jax.learning.commands", "prioqp_jax.compare")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -71,11 +71,15 @@ def _cmd_hexagon(args) -> int:
         dt=args.dt,
         speed_limit=args.speed_limit,
         record_every=args.record_every,
+        safety_radius=args.safety_radius,
+        robot=args.robot,
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    extras = "" if settings.safety_radius is None else f", safety radius {settings.safety_radius}"
     print(f"hexagon: {settings.num_steps} steps of dt={settings.dt} s "
-          f"({settings.value_functions} value functions) ...", flush=True)
+          f"({settings.value_functions} value functions, {settings.robot} robots{extras}) ...",
+          flush=True)
     result = run_hexagon(settings)
     _write_json(out / "hexagon.json", result)
     plotting.hexagon_snapshots(result, out / "hexagon_snapshots.png")
@@ -86,6 +90,10 @@ def _cmd_hexagon(args) -> int:
         d = ", ".join(f"{v:.3f}" for v in ph["goal_distance"])
         print(f"  end of phase {ph['phase']} (t={ph['t']:.0f} s): worst edge error "
               f"{ph['worst_edge_error']:.3f}, goal distances [{d}]")
+    what = "every step" if settings.safety_radius is not None else "the recorded frames"
+    print(f"closest pair of robots over {what}: {result['min_pair_distance']:.4f}"
+          + (f" (axle centres: {result['min_center_distance']:.4f})"
+             if "min_center_distance" in result else ""))
     print(f"wrote {out / 'hexagon.json'}, {out / 'hexagon_snapshots.png'}, "
           f"{out / 'hexagon_values.png'}")
     return 0
@@ -125,6 +133,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="per-component robot speed bound (default 0.5)")
     hx.add_argument("--record-every", type=_positive_int, default=50,
                     help="steps between recorded frames (default 50)")
+    hx.add_argument("--safety-radius", type=_positive_float, default=None, metavar="R",
+                    help="keep every pair of robots at least R apart with control barrier "
+                         "function rows kept in the QP above every task (default: off)")
+    hx.add_argument("--robot", choices=("single-integrator", "unicycle"),
+                    default="single-integrator",
+                    help="robot model: the paper's single integrators, or differential-drive "
+                         "unicycles through virtual points (default single-integrator)")
     hx.set_defaults(func=_cmd_hexagon)
 
     for name in _COMMAND_MODULES:

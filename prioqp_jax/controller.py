@@ -7,6 +7,7 @@ control step solves, over z = [u (m,), delta (M,)],
     subject to  (1/lambda_i) (L_f0 J_i + L_f1 J_i u + sigma_i) <= delta_i    (task rows)
                 K delta >= 0                                                  (priorities)
                 -v_max <= u_k <= v_max                                        (optional)
+                a_s u <= b_s          (optional hard rows, `safety`: CBFs, input bounds)
 
 with L_f0 J_i = dJ_i/dx f0(x), L_f1 J_i = dJ_i/dx f1(x) (jax autodiff) and the modified
 Sontag term sigma_i = sqrt((L_f0 J_i)^2 + q_i(x) ||L_f1 J_i||^2).
@@ -64,6 +65,10 @@ class ControllerConfig:
             docstring), or None for the paper's unbounded sigma_i / lambda_i.
         solver_method: passed to `solve_qp` as `method`.
         solver_options: extra keyword arguments for `solve_qp`, as a tuple of pairs.
+        safety: optional hashable object with ``rows(dynamics, x) -> (a (S, m), b (S,))``
+            (e.g. `prioqp_jax.safety.HardConstraints`): rows a u <= b that enter the QP
+            with no slack, above every task, so no priority stack can trade them away.
+            None (default) adds nothing.
     """
 
     dynamics: ControlAffine
@@ -73,6 +78,7 @@ class ControllerConfig:
     rate_limit: float | None = None
     solver_method: str = "active_set"
     solver_options: tuple = ()
+    safety: object | None = None
 
     def __post_init__(self):
         if not isinstance(self.dynamics, ControlAffine):
@@ -83,6 +89,10 @@ class ControllerConfig:
             raise ValueError(f"rate_limit must be positive or None, got {self.rate_limit}")
         if not self.row_eps > 0:
             raise ValueError(f"row_eps must be positive, got {self.row_eps}")
+        if self.safety is not None and not callable(getattr(self.safety, "rows", None)):
+            raise ValueError(
+                f"safety must have a rows(dynamics, x) method (or be None), got {self.safety!r}"
+            )
 
 
 class TaskRows(NamedTuple):
@@ -111,7 +121,7 @@ class QPProblem(NamedTuple):
     Attributes:
         P: (m + M,) diagonal Hessian 2 [1 .. 1, kappa .. kappa].
         q: (m + M,) zeros.
-        G: (M + R + 2m*[speed limit], m + M) stacked rows.
+        G: (M + R + 2m*[speed limit] + S*[safety], m + M) stacked rows.
         h: matching right-hand side.
     """
 
@@ -224,6 +234,12 @@ def build_qp(
         zeros = jnp.zeros((m, M), dtype)
         blocks += [jnp.concatenate([eye, zeros], 1), jnp.concatenate([-eye, zeros], 1)]
         rhs += [jnp.full(2 * m, config.speed_limit, dtype)]
+    if config.safety is not None:
+        hard = config.safety.rows(config.dynamics, x)
+        a_s = jnp.asarray(hard.a, dtype)
+        # zero slack columns: a hard row cannot be relaxed by any task's delta
+        blocks += [jnp.concatenate([a_s, jnp.zeros((a_s.shape[0], M), dtype)], axis=1)]
+        rhs += [jnp.asarray(hard.b, dtype)]
     G = jnp.concatenate(blocks, axis=0)
     h = jnp.concatenate(rhs)
     return QPProblem(P=P, q=jnp.zeros(m + M, dtype), G=G, h=h), rows

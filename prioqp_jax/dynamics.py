@@ -133,3 +133,103 @@ def double_integrator() -> LinearSystem:
 def single_integrator_team(num_robots: int, robot_dim: int = 2) -> SingleIntegratorTeam:
     """A team of `num_robots` single integrators in R^robot_dim (the paper's robots)."""
     return SingleIntegratorTeam(num_robots, robot_dim)
+
+
+@dataclass(frozen=True)
+class UnicycleTeam(ControlAffine):
+    """N differential-drive (unicycle) robots seen through their virtual points.
+
+    A unicycle at centre c_i with heading theta_i moves as c_i' = v_i [cos theta_i,
+    sin theta_i], theta_i' = omega_i. The near-identity diffeomorphism of multi-robot testbeds
+    takes the point p_i = c_i + ell [cos theta_i, sin theta_i] a distance ell ahead of the
+    axle, whose velocity is
+
+        p_i' = R(theta_i) diag(1, ell) [v_i, omega_i]
+             = v_i [cos theta_i, sin theta_i] + ell omega_i [-sin theta_i, cos theta_i],
+
+    an invertible map of the inputs for ell > 0: p_i is a single integrator driven through a
+    state-dependent f1. The team state stacks x = [p_1 .. p_N (2N), theta_1 .. theta_N (N)]
+    and the input u = [v_1 .. v_N (N), omega_1 .. omega_N (N)]; f0 = 0. Because the virtual
+    points come first, every team task written for single integrators (on x[:2N]; see
+    `tasks.on_positions`) drives unicycles unchanged, and the controller's autodiff rows pick
+    up f1(x) by themselves.
+
+    Integration: `step` is explicit Euler in these coordinates (p and theta advance by dt
+    times their velocities), a first-order discretisation of the same ODE as Euler in
+    (c, theta); it keeps the virtual points exact single integrators between steps, which is
+    what makes the CBF rows of `prioqp_jax.safety` exact.
+
+    Attributes:
+        num_robots: N.
+        ell: ell > 0, distance of the virtual point ahead of the axle.
+    """
+
+    num_robots: int = 1
+    ell: float = 0.1
+
+    def __init__(self, num_robots: int, ell: float = 0.1):
+        if int(num_robots) < 1:
+            raise ValueError(f"num_robots must be >= 1, got {num_robots}")
+        if not float(ell) > 0 or not np.isfinite(ell):
+            raise ValueError(f"ell must be a positive finite number, got {ell}")
+        object.__setattr__(self, "state_dim", 3 * int(num_robots))
+        object.__setattr__(self, "control_dim", 2 * int(num_robots))
+        object.__setattr__(self, "num_robots", int(num_robots))
+        object.__setattr__(self, "ell", float(ell))
+
+    @property
+    def robot_dim(self) -> int:
+        return 2
+
+    def drift(self, x: Array) -> Array:
+        return jnp.zeros_like(x)
+
+    def input_matrix(self, x: Array) -> Array:
+        N = self.num_robots
+        th = x[2 * N :]
+        c, s = jnp.cos(th), jnp.sin(th)
+        eye = jnp.eye(N, dtype=x.dtype)
+        # rows 2i, 2i+1 (p_i) and 2N + i (theta_i); columns v (N) then omega (N)
+        dv = jnp.stack([c[:, None] * eye, s[:, None] * eye], axis=1).reshape(2 * N, N)
+        dw = self.ell * jnp.stack([-s[:, None] * eye, c[:, None] * eye], axis=1).reshape(2 * N, N)
+        top = jnp.concatenate([dv, dw], axis=1)
+        bottom = jnp.concatenate([jnp.zeros((N, N), x.dtype), eye], axis=1)
+        return jnp.concatenate([top, bottom], axis=0)
+
+    def velocity(self, x: Array, u: Array) -> Array:
+        N = self.num_robots
+        th = x[2 * N :]
+        v, w = u[:N], u[N:]
+        c, s = jnp.cos(th), jnp.sin(th)
+        pdot = jnp.stack([v * c - self.ell * w * s, v * s + self.ell * w * c], axis=-1)
+        return jnp.concatenate([pdot.reshape(-1), w])
+
+    def positions(self, x: Array) -> Array:
+        """(3N,) state -> (N, 2) virtual points p_i."""
+        N = self.num_robots
+        return x[..., : 2 * N].reshape(x.shape[:-1] + (N, 2))
+
+    def headings(self, x: Array) -> Array:
+        """(3N,) state -> (N,) headings theta_i."""
+        return x[..., 2 * self.num_robots :]
+
+    def centers(self, x: Array) -> Array:
+        """(3N,) state -> (N, 2) axle centres c_i = p_i - ell [cos theta_i, sin theta_i]."""
+        th = self.headings(x)
+        return self.positions(x) - self.ell * jnp.stack([jnp.cos(th), jnp.sin(th)], axis=-1)
+
+    def state_from_centers(self, centers, headings) -> Array:
+        """Team state from axle centres (N, 2) and headings (N,): x = [p (2N), theta (N)]."""
+        c = jnp.asarray(centers)
+        th = jnp.asarray(headings, c.dtype)
+        p = c + self.ell * jnp.stack([jnp.cos(th), jnp.sin(th)], axis=-1)
+        return jnp.concatenate([p.reshape(-1), th])
+
+    @property
+    def driftless(self) -> bool:
+        return True
+
+
+def unicycle_team(num_robots: int, ell: float = 0.1) -> UnicycleTeam:
+    """A team of `num_robots` unicycles through virtual points `ell` ahead of the axle."""
+    return UnicycleTeam(num_robots, ell)

@@ -11,6 +11,14 @@ under the priority stacks (paper eq. (11); 0-based task indices in code)
 The goals are placed so that the formation conflicts with any two goal tasks (no two goals
 sit at the distance the hexagon prescribes between their robots) but not with one: a
 hexagon can be placed anywhere, so T1 and T2 together are realizable (phase 3).
+
+Beyond the paper (issue 6): `safety_radius` adds pairwise collision-avoidance CBF rows (hard,
+above every task; `prioqp_jax.safety`), and `robot="unicycle"` runs differential-drive robots
+through virtual points `ell` ahead of their axles (`dynamics.UnicycleTeam`). For unicycles
+the tasks, the phase outcomes and the recorded `positions` are those of the virtual points
+(the controlled outputs); the safety radius is applied to the virtual points enlarged by
+2 ell, which guarantees the *axle centres* stay `safety_radius` apart
+(||c_i - c_j|| >= ||p_i - p_j|| - 2 ell).
 """
 
 from __future__ import annotations
@@ -23,10 +31,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from prioqp_jax.controller import ControllerConfig
-from prioqp_jax.dynamics import single_integrator_team
+from prioqp_jax.dynamics import single_integrator_team, unicycle_team
 from prioqp_jax.priority import make_schedule
+from prioqp_jax.safety import min_pair_distance, safety_constraints
 from prioqp_jax.simulate import Scenario, SimConfig, Trajectory, simulate
-from prioqp_jax.tasks import formation_task, go_to_goal_task, hexagon_weights, worst_edge_error
+from prioqp_jax.tasks import (
+    formation_task,
+    go_to_goal_task,
+    hexagon_weights,
+    on_positions,
+    worst_edge_error,
+)
 
 NUM_ROBOTS = 6
 TASK_NAMES = ("T1 formation", "T2 robot 1 to goal 1", "T3 robot 2 to goal 2", "T4 robot 3 to goal 3")
@@ -45,6 +60,9 @@ HEXAGON_STACKS = (
     (30.0, ((0,), (1,), (2, 3))),
 )
 HEXAGON_DURATION = 45.0
+#: Initial headings of the unicycle robots (rad): varied, none facing its first motion.
+HEXAGON_THETA0 = np.array([0.0, 2.0, -2.5, 1.0, -1.0, 3.0])
+ROBOTS = ("single-integrator", "unicycle")
 
 
 @dataclass(frozen=True)
@@ -61,6 +79,13 @@ class HexagonSettings:
             O(dt |u|^2), so dt is kept small.
         speed_limit: per-component speed bound of every robot.
         record_every: steps between recorded frames.
+        safety_radius: if set, no two robots may come closer than this (CBF rows kept in
+            the QP with no slack, above every task); None for the paper's experiment.
+        safety_gamma: CBF gain gamma of dh/dt >= -gamma h (1/s).
+        robot: "single-integrator" (the paper's) or "unicycle".
+        ell: unicycles' virtual-point offset ahead of the axle.
+        omega_max: unicycles' turn-rate bound (rad/s); default speed_limit / ell, so the
+            virtual point can move sideways as fast as forwards.
     """
 
     value_functions: str = "analytic"
@@ -69,6 +94,11 @@ class HexagonSettings:
     dt: float = 1e-3
     speed_limit: float = 0.5
     record_every: int = 50
+    safety_radius: float | None = None
+    safety_gamma: float = 5.0
+    robot: str = "single-integrator"
+    ell: float = 0.1
+    omega_max: float | None = None
 
     def __post_init__(self):
         if self.value_functions not in ("analytic", "learned"):
@@ -83,6 +113,29 @@ class HexagonSettings:
             raise ValueError(f"dt must be in (0, 0.1], got {self.dt}")
         if not self.speed_limit > 0:
             raise ValueError(f"speed_limit must be positive, got {self.speed_limit}")
+        if self.robot not in ROBOTS:
+            raise ValueError(f"robot must be one of {ROBOTS}, got {self.robot!r}")
+        if self.safety_radius is not None:
+            r = float(self.safety_radius)
+            if not 0 < r < 1 or r != r:
+                raise ValueError(
+                    f"safety_radius must be in (0, 1) (the hexagon's side is 1), got {r}"
+                )
+            x0_gap = float(min_pair_distance(HEXAGON_X0))
+            if r >= x0_gap:
+                raise ValueError(
+                    f"safety_radius={r} must be below the initial closest pair distance "
+                    f"{x0_gap:.3f}"
+                )
+        if not self.safety_gamma > 0 or self.safety_gamma * self.dt > 1:
+            raise ValueError(
+                f"safety_gamma must be positive with safety_gamma * dt <= 1, got "
+                f"{self.safety_gamma}"
+            )
+        if not self.ell > 0:
+            raise ValueError(f"ell must be positive, got {self.ell}")
+        if self.omega_max is not None and not self.omega_max > 0:
+            raise ValueError(f"omega_max must be positive or None, got {self.omega_max}")
         steps = round(HEXAGON_DURATION / self.dt)
         if abs(steps * self.dt - HEXAGON_DURATION) > 1e-9 or steps % self.record_every:
             raise ValueError(
@@ -93,6 +146,10 @@ class HexagonSettings:
     @property
     def num_steps(self) -> int:
         return round(HEXAGON_DURATION / self.dt)
+
+    @property
+    def turn_rate_limit(self) -> float:
+        return self.speed_limit / self.ell if self.omega_max is None else float(self.omega_max)
 
 
 def hexagon_tasks(goals=HEXAGON_GOALS, value_functions: str = "analytic") -> tuple:
@@ -110,27 +167,64 @@ def hexagon_tasks(goals=HEXAGON_GOALS, value_functions: str = "analytic") -> tup
     return (formation, *goal_tasks)
 
 
+def hexagon_controller(settings: HexagonSettings = HexagonSettings()) -> ControllerConfig:
+    """The controller structure of the hexagon experiment for `settings` (robot, safety)."""
+    unicycle = settings.robot == "unicycle"
+    radius = settings.safety_radius
+    if unicycle and radius is not None:
+        radius = radius + 2 * settings.ell  # virtual points apart by r + 2 ell: centres by r
+    bounds = None
+    if unicycle:
+        # |v| <= speed_limit, |omega| <= omega_max: different units, so explicit bounds
+        bounds = (settings.speed_limit,) * NUM_ROBOTS + (settings.turn_rate_limit,) * NUM_ROBOTS
+    safety = None
+    if radius is not None or bounds is not None:
+        safety = safety_constraints(
+            NUM_ROBOTS, radius=radius, gamma=settings.safety_gamma, input_bounds=bounds
+        )
+    dynamics = (
+        unicycle_team(NUM_ROBOTS, settings.ell) if unicycle else single_integrator_team(NUM_ROBOTS)
+    )
+    return ControllerConfig(
+        dynamics=dynamics,
+        speed_limit=None if unicycle else settings.speed_limit,
+        rate_limit=settings.speed_limit,
+        safety=safety,
+    )
+
+
+def hexagon_initial_state(settings: HexagonSettings = HexagonSettings(), x0=HEXAGON_X0):
+    """(n,) initial state: positions (6, 2) stacked, plus HEXAGON_THETA0 for unicycles.
+
+    For unicycles `x0` are the initial virtual points (the tasks' outputs start where the
+    single integrators start).
+    """
+    x0 = np.asarray(x0, dtype=float).reshape(-1)
+    if settings.robot == "unicycle":
+        x0 = np.concatenate([x0, HEXAGON_THETA0])
+    return x0
+
+
 def hexagon_problem(
     settings: HexagonSettings = HexagonSettings(), x0=HEXAGON_X0, goals=HEXAGON_GOALS
 ) -> tuple[Scenario, SimConfig]:
     """The hexagon experiment as a (Scenario, SimConfig) pair ready for `simulate`."""
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     schedule = make_schedule(HEXAGON_STACKS, 4, settings.l, dtype=dtype)
+    tasks = hexagon_tasks(goals, settings.value_functions)
+    if settings.robot == "unicycle":
+        tasks = tuple(on_positions(t, 2 * NUM_ROBOTS) for t in tasks)
     tasks = jax.tree_util.tree_map(
         lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
-        hexagon_tasks(goals, settings.value_functions),
+        tasks,
     )
     scenario = Scenario(
-        x0=jnp.asarray(np.asarray(x0).reshape(-1), dtype),
+        x0=jnp.asarray(hexagon_initial_state(settings, x0), dtype),
         tasks=tasks,
         schedule=schedule,
         kappa=jnp.asarray(settings.kappa, dtype),
     )
-    controller = ControllerConfig(
-        dynamics=single_integrator_team(NUM_ROBOTS),
-        speed_limit=settings.speed_limit,
-        rate_limit=settings.speed_limit,
-    )
+    controller = hexagon_controller(settings)
     config = SimConfig(
         controller=controller,
         dt=settings.dt,
@@ -148,7 +242,8 @@ def phase_outcomes(traj: Trajectory, goals=HEXAGON_GOALS) -> list[dict]:
     """
     W = hexagon_weights()
     t = np.asarray(traj.t)
-    pos = np.asarray(traj.x).reshape(len(t), NUM_ROBOTS, 2)
+    # positions come first in the state (single integrators, unicycles' virtual points)
+    pos = np.asarray(traj.x)[:, : 2 * NUM_ROBOTS].reshape(len(t), NUM_ROBOTS, 2)
     ends = [s for s, _ in HEXAGON_STACKS[1:]] + [HEXAGON_DURATION]
     out = []
     for k, t_end in enumerate(ends):
@@ -170,19 +265,49 @@ def run_hexagon(settings: HexagonSettings = HexagonSettings()) -> dict:
 
     Keys: t [T], positions [T][6][2], goals [3][2], J [T][4], W [6][6], switch_times,
     stacks, task_names, phases (per-phase outcomes), settings, failed_steps, compile_s,
-    wall_s, max_qp_iterations.
+    wall_s, max_qp_iterations, min_pair_distance (closest two robots' positions over the
+    recorded frames; over *every* step when `safety_radius` is set, see below). Unicycles
+    add headings [T][6], centers [T][6][2] (axle centres) and min_center_distance.
+
+    With `safety_radius` set the rollout records every step (so that the safety check sees
+    every state, not one in `record_every`) and the result keeps one frame in
+    `record_every`; `steps_checked` says how many states the distances were taken over.
     """
     scenario, config = hexagon_problem(settings)
+    every_step = settings.safety_radius is not None
+    if every_step:
+        config = SimConfig(config.controller, config.dt, config.num_steps, record_every=1)
     t0 = time.perf_counter()
     compiled = jax.jit(simulate, static_argnames="config").lower(scenario, config).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     traj = jax.block_until_ready(compiled(scenario))
     wall_s = time.perf_counter() - t0
+    x_all = np.asarray(traj.x)
+    pos_all = x_all[:, : 2 * NUM_ROBOTS].reshape(-1, NUM_ROBOTS, 2)
+    extra = {
+        "min_pair_distance": float(min_pair_distance(pos_all).min()),
+        "steps_checked": int(x_all.shape[0]),
+    }
+    if settings.robot == "unicycle":
+        centers_all = np.asarray(config.controller.dynamics.centers(jnp.asarray(x_all)))
+        extra["min_center_distance"] = float(min_pair_distance(centers_all).min())
+    if every_step:
+        keep = slice(None, None, settings.record_every)
+        traj = jax.tree_util.tree_map(
+            lambda a: a[keep] if getattr(a, "ndim", 0) >= 1 else a, traj
+        )
     T = traj.t.shape[0]
+    x = np.asarray(traj.x)
+    positions = x[:, : 2 * NUM_ROBOTS].reshape(T, NUM_ROBOTS, 2)
+    if settings.robot == "unicycle":
+        extra["headings"] = x[:, 2 * NUM_ROBOTS :].tolist()
+        extra["centers"] = np.asarray(
+            config.controller.dynamics.centers(jnp.asarray(x))
+        ).tolist()
     return {
         "t": np.asarray(traj.t).tolist(),
-        "positions": np.asarray(traj.x).reshape(T, NUM_ROBOTS, 2).tolist(),
+        "positions": positions.tolist(),
         "goals": HEXAGON_GOALS.tolist(),
         "J": np.asarray(traj.values).tolist(),
         "delta": np.asarray(traj.delta).tolist(),
@@ -198,10 +323,17 @@ def run_hexagon(settings: HexagonSettings = HexagonSettings()) -> dict:
             "dt": settings.dt,
             "speed_limit": settings.speed_limit,
             "num_steps": settings.num_steps,
+            "record_every": settings.record_every,
+            "safety_radius": settings.safety_radius,
+            "safety_gamma": settings.safety_gamma,
+            "robot": settings.robot,
+            "ell": settings.ell if settings.robot == "unicycle" else None,
+            "omega_max": settings.turn_rate_limit if settings.robot == "unicycle" else None,
             "dtype": str(traj.x.dtype),
         },
         "failed_steps": int(traj.failed_steps),
         "max_qp_iterations": int(traj.max_iterations),
         "compile_s": compile_s,
         "wall_s": wall_s,
+        **extra,
     }

@@ -220,3 +220,41 @@ def go_to_goal_task(
         params=params,
         name=name or f"goal{int(robot) + 1}",
     )
+
+
+# --------------------------------------------------------------------------- other robots
+
+
+@dataclass(frozen=True)
+class PositionPart:
+    """Evaluate a team function on the first `size` entries of the state: fn(params, x[:size]).
+
+    Robots whose state holds more than their positions (unicycles: [p (2N), theta (N)]) keep
+    the positions first, so a task written for stacked single-integrator positions reads
+    them here; its gradient is zero in the remaining entries.
+    """
+
+    fn: Callable
+    size: int
+
+    def __call__(self, params, x):
+        return self.fn(params, x[: self.size])
+
+
+def on_positions(task: Task, size: int) -> Task:
+    """The same task evaluated on x[:size] (e.g. size = 2N for a unicycle team's points).
+
+    Args:
+        task: a task written for the (size,) stacked positions.
+        size: number of leading state entries that hold the positions.
+    """
+    if int(size) < 1:
+        raise ValueError(f"size must be >= 1, got {size}")
+    lam = None if task.lam_fn is None else PositionPart(task.lam_fn, int(size))
+    return Task(
+        value_fn=PositionPart(task.value_fn, int(size)),
+        state_cost_fn=PositionPart(task.state_cost_fn, int(size)),
+        params=task.params,
+        lam_fn=lam,
+        name=task.name,
+    )
