@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from prioqp_jax.qp import active_set as _as
+from prioqp_jax.qp.batch import solve_qp_batch
 from prioqp_jax.qp.diff import differentiable as _differentiable
 from prioqp_jax.qp.solution import QPSolution, QPStatus
 
@@ -174,9 +175,3 @@ def _solve(P, q, G, h, A, b, y0_ineq, y0_eq, *, method, warm, max_iter, tol):
 
         fn = _differentiable(forward, eps=eps, act_tol=float(np.sqrt(tol)))
     return fn(P, q, G, h, A, b, y0_ineq, y0_eq)
-
-
-def solve_qp_batch(*args, **kwargs):  # pragma: no cover - replaced by the fast path below
-    from prioqp_jax.qp.batch import solve_qp_batch as _f
-
-    return _f(*args, **kwargs)
