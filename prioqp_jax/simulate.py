@@ -128,6 +128,39 @@ def _step(config: SimConfig, scenario: Scenario, carry, k):
     return (x_next, out.qp), record
 
 
+def check_scenario(scenario: Scenario, config: SimConfig, batched: bool = False) -> None:
+    """Raise `ValueError` naming the field if a scenario does not fit the config.
+
+    Checks shapes always and values (kappa > 0, finite x0) where they are concrete, so a
+    bad argument fails before anything is traced.
+    """
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+    if not isinstance(config, SimConfig):
+        raise ValueError(f"config must be a SimConfig, got {type(config).__name__}")
+    lead = 1 if batched else 0
+    n = config.controller.dynamics.state_dim
+    x0 = jnp.asarray(scenario.x0)
+    if x0.ndim != 1 + lead or x0.shape[-1] != n:
+        want = "(B, n)" if batched else "(n,)"
+        raise ValueError(f"scenario.x0 must have shape {want} with n = {n}, got {x0.shape}")
+    M = len(scenario.tasks)
+    if M < 1:
+        raise ValueError("scenario.tasks must hold at least one Task")
+    if scenario.schedule.num_tasks != M:
+        raise ValueError(
+            f"scenario.schedule is built for {scenario.schedule.num_tasks} tasks, "
+            f"but scenario.tasks holds {M}"
+        )
+    kappa = jnp.asarray(scenario.kappa)
+    if kappa.ndim != lead:
+        raise ValueError(f"scenario.kappa must be a scalar per team, got shape {kappa.shape}")
+    if not isinstance(kappa, jax.core.Tracer) and not bool(jnp.all(kappa > 0)):
+        raise ValueError("scenario.kappa must be positive")
+    if not isinstance(x0, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(x0))):
+        raise ValueError("scenario.x0 must be finite")
+
+
 def simulate(scenario: Scenario, config: SimConfig) -> Trajectory:
     """Roll one team out for `config.num_steps` steps (jit-compiled on first call).
 
@@ -137,7 +170,11 @@ def simulate(scenario: Scenario, config: SimConfig) -> Trajectory:
 
     Returns:
         `Trajectory` with T = config.num_frames frames.
+
+    Raises:
+        ValueError: if the scenario does not fit the config (see `check_scenario`).
     """
+    check_scenario(scenario, config)
     return _simulate_jit(scenario, config)
 
 
@@ -182,7 +219,6 @@ def _simulate(scenario: Scenario, config: SimConfig) -> Trajectory:
 _simulate_jit = jax.jit(_simulate, static_argnames="config")
 
 
-@partial(jax.jit, static_argnames="config")
 def simulate_batch(scenarios: Scenario, config: SimConfig) -> Trajectory:
     """`simulate` vmapped over a batch of scenarios (leading axis on every leaf).
 
@@ -193,7 +229,16 @@ def simulate_batch(scenarios: Scenario, config: SimConfig) -> Trajectory:
 
     Returns:
         `Trajectory` with a leading axis B on every field.
+
+    Raises:
+        ValueError: if the scenarios do not fit the config (see `check_scenario`).
     """
+    check_scenario(scenarios, config, batched=True)
+    return _simulate_batch_jit(scenarios, config)
+
+
+@partial(jax.jit, static_argnames="config")
+def _simulate_batch_jit(scenarios: Scenario, config: SimConfig) -> Trajectory:
     return jax.vmap(lambda s: _simulate(s, config))(scenarios)
 
 

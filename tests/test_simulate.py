@@ -5,12 +5,20 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from prioqp_jax.controller import ControllerConfig, prioritized_control
 from prioqp_jax.dynamics import single_integrator_team
 from prioqp_jax.priority import make_schedule
-from prioqp_jax.simulate import Scenario, SimConfig, _simulate_jit, simulate, simulate_batch
-from prioqp_jax.simulate import stack_scenarios
+from prioqp_jax.simulate import (
+    Scenario,
+    SimConfig,
+    _simulate_batch_jit,
+    _simulate_jit,
+    simulate,
+    simulate_batch,
+    stack_scenarios,
+)
 from prioqp_jax.tasks import formation_task, go_to_goal_task, hexagon_weights
 
 STACKS = [(0.0, [[1, 2, 3], [0]]), (0.05, [[0], [1, 2, 3]]), (0.1, [[0], [1], [2, 3]])]
@@ -73,7 +81,7 @@ def test_vmap_over_teams_matches_single_rollouts_and_does_not_recompile():
     swapped = [(0.0, [[0], [1, 2, 3]]), (0.02, [[2], [0, 1, 3]]), (0.07, [[1, 2, 3], [0]])]
     other = [scenario(seed=s, stacks=swapped) for s in (4, 5, 6)]
     simulate_batch(stack_scenarios(other), CONFIG)
-    assert simulate_batch._cache_size() == 1
+    assert _simulate_batch_jit._cache_size() == 1
 
 
 def test_switching_the_stack_or_moving_a_goal_does_not_recompile():
@@ -85,3 +93,21 @@ def test_switching_the_stack_or_moving_a_goal_does_not_recompile():
     c = simulate(scenario(0, stacks=swapped), config)
     assert _simulate_jit._cache_size() == before + 1
     assert not np.allclose(a.x, b.x) and not np.allclose(a.x, c.x)
+
+
+def test_bad_scenarios_raise_before_tracing():
+    sc = scenario()
+    before = _simulate_jit._cache_size()
+    with pytest.raises(ValueError, match="x0"):
+        simulate(sc.replace(x0=jnp.zeros(10)), CONFIG)
+    with pytest.raises(ValueError, match="kappa"):
+        simulate(sc.replace(kappa=jnp.asarray(-1.0)), CONFIG)
+    with pytest.raises(ValueError, match="schedule"):
+        simulate(sc.replace(tasks=sc.tasks[:3]), CONFIG)
+    with pytest.raises(ValueError, match="x0"):
+        simulate(sc.replace(x0=jnp.full(12, jnp.nan)), CONFIG)
+    with pytest.raises(ValueError, match=r"\(B, n\)"):
+        simulate_batch(sc, CONFIG)
+    with pytest.raises(ValueError, match="record_every"):
+        SimConfig(controller=CONFIG.controller, dt=0.01, num_steps=10, record_every=3)
+    assert _simulate_jit._cache_size() == before
