@@ -7,13 +7,15 @@ differs. With z = [u (m,), delta (M,)] and task rows a_i u - delta_i <= b_i:
 
 Strict lexicographic (hierarchical) control, one QP per level k = 1..L in sequence,
 
-    level k:  minimize    ||delta_{L_k}||^2 + rho (||u||^2 + ||delta_{not L_k}||^2)
-              subject to  all task rows and hard rows,
-                          delta_i <= delta_i^* + tol (1 + |delta_i^*|)   for i in L_1 .. L_{k-1}
+    level k:  minimize    ||delta_{L_k}||^2 + rho ||u||^2
+              subject to  a_i u - delta_i <= b_i                         for i in L_k
+                          a_i u <= b_i + delta_i^* + tol (1 + |delta_i^*|)  for i in L_1 .. L_{k-1}
+                          hard rows (speed limits, safety)
 
 (delta_i^* the optimum found at task i's own level; rho a small regularization that keeps
-the Hessian positive definite), then one last QP minimizing ||u||^2 + rho ||delta||^2 with
-every level's slack held, so u is the min-norm input among the lexicographic optima. A
+the Hessian positive definite; lower levels' rows are left out), then one last QP
+minimizing ||u||^2 with every level held, so u is the min-norm input among the
+lexicographic optima. A
 lower level can never degrade a higher one (beyond tol): the classical null-space-projection
 hierarchy written as a cascade of QPs (Kanoun et al., Escande et al.).
 
@@ -242,7 +244,8 @@ def lexicographic_control(
         tol: relative tolerance on the held slacks delta_i <= delta_i^* + tol (1 + |delta_i^*|).
 
     Returns:
-        `BaselineOutput`; u comes from the final min-norm QP.
+        `BaselineOutput`; u comes from the final min-norm QP, delta holds each task's slack
+        delta_i^* found at its own level.
     """
     qp, rows = _base_qp(config, x, tasks, 1.0, task_mask)
     dtype = x.dtype
@@ -254,20 +257,28 @@ def lexicographic_control(
     held_before = jnp.cumsum(jnp.concatenate([jnp.zeros((1, M), dtype), levels]), axis=0)
     held_before = jnp.minimum(held_before, 1.0)  # (L+1, M): levels above stage k
     u_weight = jnp.concatenate([jnp.full((L,), reg, dtype), jnp.ones((1,), dtype)])
-    fix_G = jnp.concatenate([jnp.zeros((M, m), dtype), jnp.eye(M, dtype=dtype)], axis=1)
-    G = jnp.concatenate([qp.G, fix_G])
+    G_task, h_task = qp.G[:M], qp.h[:M]  # [a, -I], b
+    G_rest, h_rest = qp.G[M:], qp.h[M:]  # zero K row, speed limits, hard safety rows
+    a = G_task[:, :m]
+    eye = jnp.eye(M, dtype=dtype)
 
     def stage(dstar, inputs):
-        obj, held, uw, warm = inputs
-        P = 2.0 * jnp.concatenate([jnp.broadcast_to(uw, (m,)), obj + reg * (1.0 - obj)])
+        cur, held, uw, warm = inputs
+        below = jnp.clip(1.0 - cur - held, 0.0, 1.0)
+        # A held task's slack is eliminated: its row a_i u <= b_i + delta_i^* + tol acts on u
+        # alone (keeping a slack variable with a tiny weight makes the dual ill-conditioned).
+        # Rows of lower levels are dropped (0 <= 1): their slacks are free at this stage.
+        # Every slack then carries weight 1: the current level's are the objective, the
+        # others are unconstrained and sit at 0.
         bound = dstar + tol * (1.0 + jnp.abs(dstar))
-        # rows of tasks not yet held read 0 <= 1 (harmless padding, constant shape)
-        h = jnp.concatenate([qp.h, jnp.where(held > 0, bound, 1.0)])
-        G_k = G.at[qp.G.shape[0]:].multiply(held[:, None])
-        sol = solve_qp(P, jnp.zeros_like(P), G_k, h, method=config.solver_method,
+        G_t = jnp.concatenate([a * (cur + held)[:, None], -eye * cur[None, :]], axis=1)
+        h_t = jnp.where(below > 0, 1.0, h_task + held * bound)
+        G = jnp.concatenate([G_t, G_rest])
+        h = jnp.concatenate([h_t, h_rest])
+        P = 2.0 * jnp.concatenate([jnp.broadcast_to(uw, (m,)), jnp.ones((M,), dtype)])
+        sol = solve_qp(P, jnp.zeros_like(P), G, h, method=config.solver_method,
                        init=warm, **dict(config.solver_options))
-        delta = sol.z[m:]
-        dstar = jnp.where(obj > 0, delta, dstar)
+        dstar = jnp.where(cur > 0, sol.z[m:], dstar)
         return dstar, sol
 
     dstar0 = jnp.zeros((M,), dtype)
@@ -279,14 +290,11 @@ def lexicographic_control(
             sols.append(sol)
         sol_all = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sols)
     else:
-        def body(d, inp):
-            return stage(d, inp)
-
-        dstar, sol_all = jax.lax.scan(body, dstar0, (stage_obj, held_before, u_weight, init))
-    z = jax.tree_util.tree_map(lambda a: a[-1], sol_all).z
+        dstar, sol_all = jax.lax.scan(stage, dstar0, (stage_obj, held_before, u_weight, init))
+    z = sol_all.z[-1]
     return BaselineOutput(
         u=z[:m],
-        delta=z[m:],
+        delta=dstar,
         values=rows.values,
         status=jnp.max(sol_all.status).astype(jnp.int32),
         iterations=jnp.sum(sol_all.iterations).astype(jnp.int32),

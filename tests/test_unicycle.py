@@ -1,0 +1,94 @@
+"""Unicycles through virtual points: kinematics by hand, task rows, and the hexagon phases."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from prioqp_jax.controller import ControllerConfig, task_rows
+from prioqp_jax.dynamics import UnicycleTeam, unicycle_team
+from prioqp_jax.priority import make_schedule
+from prioqp_jax.safety import safety_constraints
+from prioqp_jax.scenarios import HexagonSettings, run_hexagon
+from prioqp_jax.simulate import Scenario, SimConfig, simulate
+from prioqp_jax.tasks import formation_task, go_to_goal_task, hexagon_weights, on_positions
+
+
+def test_virtual_point_velocity_is_the_unicycle_kinematics():
+    # p = c + ell e(theta) with c' = v e(theta), theta' = w: differentiate the map by jvp
+    N, ell = 3, 0.1
+    dyn = unicycle_team(N, ell)
+    rng = np.random.default_rng(0)
+    c, th = rng.normal(size=(N, 2)), rng.uniform(-np.pi, np.pi, N)
+    v, w = rng.normal(size=N), rng.normal(size=N)
+    cdot = v[:, None] * np.stack([np.cos(th), np.sin(th)], 1)
+
+    def to_state(c, th):
+        return dyn.state_from_centers(c, th)
+
+    x, xdot = jax.jvp(to_state, (jnp.asarray(c), jnp.asarray(th)),
+                      (jnp.asarray(cdot), jnp.asarray(w)))
+    u = jnp.asarray(np.concatenate([v, w]))
+    np.testing.assert_allclose(dyn.velocity(x, u), xdot, atol=1e-12)
+    np.testing.assert_allclose(dyn.input_matrix(x) @ u, xdot, atol=1e-12)
+    np.testing.assert_allclose(dyn.centers(x), c, atol=1e-12)
+    assert dyn.input_matrix(x).shape == (3 * N, 2 * N) and dyn.driftless
+
+
+def test_task_rows_on_virtual_points_match_the_hand_gradient():
+    N, ell = 2, 0.2
+    dyn = unicycle_team(N, ell)
+    goal = np.array([1.0, -0.5])
+    task = on_positions(go_to_goal_task(1, jnp.asarray(goal), N), 2 * N)
+    x = jnp.asarray([0.0, 0.0, 0.3, 0.4, 0.1, 2.0])
+    rows = task_rows(ControllerConfig(dyn, normalize_rows=False), x, (task,))
+    e = np.asarray(x[2:4]) - goal
+    th = float(x[5])
+    # J = |p_1 - g|^2: dJ/du = 2 e' [e(th) | ell e_perp(th)] in robot 1's (v_1, w_1)
+    lf1 = np.zeros(4)
+    lf1[1] = 2 * e @ [np.cos(th), np.sin(th)]
+    lf1[3] = 2 * ell * e @ [-np.sin(th), np.cos(th)]
+    np.testing.assert_allclose(rows.a[0], lf1, atol=1e-12)
+    np.testing.assert_allclose(rows.b[0], -np.sqrt(e @ e) * np.linalg.norm(lf1), rtol=1e-10)
+    np.testing.assert_allclose(rows.grads[0][4:], 0.0)  # headings do not enter the task
+
+
+def test_single_unicycle_reaches_its_goal_within_bounds():
+    dyn = unicycle_team(1, 0.1)
+    goal = jnp.asarray([1.0, 1.0])
+    task = on_positions(go_to_goal_task(0, goal, 1), 2)
+    v_max, w_max = 0.5, 5.0
+    cfg = SimConfig(ControllerConfig(dyn, rate_limit=0.5,
+                                     safety=safety_constraints(1, input_bounds=(v_max, w_max))),
+                    dt=0.01, num_steps=1000, record_every=10)
+    # facing away from the goal: it must turn around
+    sc = Scenario(x0=jnp.asarray([0.0, 0.0, -2.5]), tasks=(task,),
+                  schedule=make_schedule([(0.0, [[0]])], 1, 1e-3, dtype=jnp.float64),
+                  kappa=jnp.asarray(10.0))
+    traj = simulate(sc, cfg)
+    u = np.asarray(traj.u)
+    assert np.linalg.norm(np.asarray(traj.x[-1, :2]) - np.asarray(goal)) <= 0.05
+    assert np.abs(u[:, 0]).max() <= v_max + 1e-9 and np.abs(u[:, 1]).max() <= w_max + 1e-9
+    assert int(traj.failed_steps) == 0
+
+
+def test_bad_unicycle_arguments_raise():
+    with pytest.raises(ValueError, match="ell"):
+        UnicycleTeam(3, ell=0.0)
+    with pytest.raises(ValueError, match="robot"):
+        HexagonSettings(robot="quadrotor")
+
+
+def test_formation_task_on_positions_ignores_headings():
+    W = hexagon_weights()
+    t = on_positions(formation_task(W), 12)
+    x = jnp.asarray(np.random.default_rng(2).normal(size=18))
+    assert float(t.value(x)) == pytest.approx(float(formation_task(W).value(x[:12])))
+
+
+def test_hexagon_unicycle_phase_outcomes():
+    from test_scenarios import check_phases
+
+    res = run_hexagon(HexagonSettings(value_functions="analytic", robot="unicycle"))
+    check_phases(res)  # measured on the virtual points, the tasks' outputs
+    assert np.asarray(res["centers"]).shape == np.asarray(res["positions"]).shape
