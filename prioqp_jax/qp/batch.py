@@ -99,6 +99,11 @@ def _chunk_solve(P, q, G, h, y0, *, warm, max_iter, tol, eps, refine, polish_ste
             Hs[i, j] = jnp.sum(Gt[i] * Gt[j], axis=0)
     Cq = jnp.sum(Gt * qt[None], axis=1)  # (m, C)
     c = dt + Cq
+    # Materialize the setup: otherwise XLA fuses (recomputes) it into every consumer.
+    keys = list(Hs)
+    vals = lax.optimization_barrier((tuple(Hs[k_] for k_ in keys), Cq, c, Gt, qt, dt))
+    Hs = dict(zip(keys, vals[0]))
+    Cq, c, Gt, qt, dt = vals[1:]
 
     def Hf(i, j):
         return Hs[(i, j)] if i >= j else Hs[(j, i)]
@@ -154,7 +159,7 @@ def _chunk_solve(P, q, G, h, y0, *, warm, max_iter, tol, eps, refine, polish_ste
         wp = wl
         for _ in range(refine):
             wp = _solve(L, inv, [Wf[i] * (eps * wp[i] - c[i]) for i in range(m)])
-        dw = [wp[i] - wl[i] for i in range(m)]
+        dw = list(lax.optimization_barrier(tuple(wp[i] - wl[i] for i in range(m))))
         neg = [Wb[i] & (dw[i] < 0) for i in range(m)]
         ratio = [jnp.where(neg[i], wl[i] / jnp.where(neg[i], -dw[i], 1.0), jnp.inf)
                  for i in range(m)]
@@ -163,7 +168,8 @@ def _chunk_solve(P, q, G, h, y0, *, warm, max_iter, tol, eps, refine, polish_ste
         block = [neg[i] & (ratio[i] <= t) & ~full for i in range(m)]
         Wn = [Wb[i] & ~block[i] for i in range(m)]
         wn = [jnp.where(Wn[i], jnp.maximum(wl[i] + t * dw[i], 0.0), 0.0) for i in range(m)]
-        s = [a + ci for a, ci in zip(Hw(wn), c)]
+        wn = list(lax.optimization_barrier(tuple(wn)))
+        s = list(lax.optimization_barrier(tuple(a + ci for a, ci in zip(Hw(wn), c))))
         Wn = [jnp.where(full, Wn[i] | (s[i] < -tol), Wn[i]) for i in range(m)]
         dn = full & converged(s, wn, Wn)
         inf_ = ~dn & farkas(wn, s)
