@@ -101,7 +101,9 @@ def level_matrix(levels: Levels, num_tasks: int, num_levels: int | None = None) 
         levels = levels + [rest]
     L = len(levels) if num_levels is None else int(num_levels)
     if L < len(levels):
-        raise ValueError(f"num_levels={num_levels} is smaller than the stack's {len(levels)} levels")
+        raise ValueError(
+            f"num_levels={num_levels} is smaller than the stack's {len(levels)} levels"
+        )
     out = np.zeros((L, num_tasks))
     for k, lv in enumerate(levels):
         out[k, lv] = 1.0

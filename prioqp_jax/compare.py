@@ -109,12 +109,20 @@ def qp_step_times(scenario, config, states_by_phase, repeats: int = 3) -> dict:
 
 
 def run_compare(
-    settings: HexagonSettings = HexagonSettings(),
+    settings: HexagonSettings | None = None,
     tol: float = 0.05,
     timing_states: int = 32,
     repeats: int = 3,
 ) -> dict:
-    """Run the three schemes on the hexagon experiment; JSON-ready result (see module doc)."""
+    """Run the three schemes on the hexagon experiment; JSON-ready result (see module doc).
+
+    Args:
+        settings: hexagon settings (default `HexagonSettings()`).
+        tol: error threshold of the time to converge.
+        timing_states: states per phase timed for the QP time per step.
+        repeats: timing repeats (best kept).
+    """
+    settings = HexagonSettings() if settings is None else settings
     scenario, config = hexagon_problem(settings)
     dtype = scenario.x0.dtype
     base = BaselineScenario(

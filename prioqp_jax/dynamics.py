@@ -148,11 +148,22 @@ class UnicycleTeam(ControlAffine):
              = v_i [cos theta_i, sin theta_i] + ell omega_i [-sin theta_i, cos theta_i],
 
     an invertible map of the inputs for ell > 0: p_i is a single integrator driven through a
-    state-dependent f1. The team state stacks x = [p_1 .. p_N (2N), theta_1 .. theta_N (N)]
-    and the input u = [v_1 .. v_N (N), omega_1 .. omega_N (N)]; f0 = 0. Because the virtual
-    points come first, every team task written for single integrators (on x[:2N]; see
-    `tasks.on_positions`) drives unicycles unchanged, and the controller's autodiff rows pick
-    up f1(x) by themselves.
+    state-dependent f1. The team state stacks x = [p_1 .. p_N (2N), theta_1 .. theta_N (N)].
+
+    Inputs. With `scaled_turn_rate=True` (default) u = [v_1 .. v_N, ell omega_1 .. ell
+    omega_N]: the second block is the virtual point's sideways speed, so p_i' = R(theta_i) u_i
+    with R a rotation and ||u||^2 = sum_i ||p_i'||^2. The controller's min-norm objective then
+    weighs the points' velocities exactly as for single integrators: its QP is the single
+    integrators' QP rotated robot by robot, and (speed bounds aside) the points follow the
+    single-integrator solution, which is the standard "single-integrator controller through
+    the diffeomorphism" of testbeds (v = e_theta' mu, omega = e_perp' mu / ell). With
+    `scaled_turn_rate=False`, u = [v, omega] in physical units; the objective v^2 + omega^2
+    then makes sideways motion of the point cost 1/ell^2 more than forward motion (slow to
+    correct a bad heading). `wheel_commands` returns (v, omega) either way.
+
+    Because the virtual points come first, every team task written for single integrators
+    (on x[:2N]; see `tasks.on_positions`) drives unicycles unchanged, and the controller's
+    autodiff rows pick up f1(x) by themselves.
 
     Integration: `step` is explicit Euler in these coordinates (p and theta advance by dt
     times their velocities), a first-order discretisation of the same ODE as Euler in
@@ -162,12 +173,14 @@ class UnicycleTeam(ControlAffine):
     Attributes:
         num_robots: N.
         ell: ell > 0, distance of the virtual point ahead of the axle.
+        scaled_turn_rate: input block 2 is ell omega (True) or omega (False).
     """
 
     num_robots: int = 1
     ell: float = 0.1
+    scaled_turn_rate: bool = True
 
-    def __init__(self, num_robots: int, ell: float = 0.1):
+    def __init__(self, num_robots: int, ell: float = 0.1, scaled_turn_rate: bool = True):
         if int(num_robots) < 1:
             raise ValueError(f"num_robots must be >= 1, got {num_robots}")
         if not float(ell) > 0 or not np.isfinite(ell):
@@ -176,10 +189,26 @@ class UnicycleTeam(ControlAffine):
         object.__setattr__(self, "control_dim", 2 * int(num_robots))
         object.__setattr__(self, "num_robots", int(num_robots))
         object.__setattr__(self, "ell", float(ell))
+        object.__setattr__(self, "scaled_turn_rate", bool(scaled_turn_rate))
 
     @property
     def robot_dim(self) -> int:
         return 2
+
+    @property
+    def _side_gain(self) -> float:
+        """Sideways point speed per unit of input block 2."""
+        return 1.0 if self.scaled_turn_rate else self.ell
+
+    @property
+    def _turn_gain(self) -> float:
+        """theta' per unit of input block 2."""
+        return 1.0 / self.ell if self.scaled_turn_rate else 1.0
+
+    def wheel_commands(self, u: Array) -> tuple[Array, Array]:
+        """(v (N,), omega (N,)) of the input u (2N,)."""
+        N = self.num_robots
+        return u[..., :N], u[..., N:] * self._turn_gain
 
     def drift(self, x: Array) -> Array:
         return jnp.zeros_like(x)
@@ -189,11 +218,11 @@ class UnicycleTeam(ControlAffine):
         th = x[2 * N :]
         c, s = jnp.cos(th), jnp.sin(th)
         eye = jnp.eye(N, dtype=x.dtype)
-        # rows 2i, 2i+1 (p_i) and 2N + i (theta_i); columns v (N) then omega (N)
+        # rows 2i, 2i+1 (p_i) and 2N + i (theta_i); columns v (N) then the turn input (N)
         dv = jnp.stack([c[:, None] * eye, s[:, None] * eye], axis=1).reshape(2 * N, N)
-        dw = self.ell * jnp.stack([-s[:, None] * eye, c[:, None] * eye], axis=1).reshape(2 * N, N)
-        top = jnp.concatenate([dv, dw], axis=1)
-        bottom = jnp.concatenate([jnp.zeros((N, N), x.dtype), eye], axis=1)
+        dw = self._side_gain * jnp.stack([-s[:, None] * eye, c[:, None] * eye], axis=1)
+        top = jnp.concatenate([dv, dw.reshape(2 * N, N)], axis=1)
+        bottom = jnp.concatenate([jnp.zeros((N, N), x.dtype), self._turn_gain * eye], axis=1)
         return jnp.concatenate([top, bottom], axis=0)
 
     def velocity(self, x: Array, u: Array) -> Array:
@@ -201,8 +230,9 @@ class UnicycleTeam(ControlAffine):
         th = x[2 * N :]
         v, w = u[:N], u[N:]
         c, s = jnp.cos(th), jnp.sin(th)
-        pdot = jnp.stack([v * c - self.ell * w * s, v * s + self.ell * w * c], axis=-1)
-        return jnp.concatenate([pdot.reshape(-1), w])
+        g = self._side_gain
+        pdot = jnp.stack([v * c - g * w * s, v * s + g * w * c], axis=-1)
+        return jnp.concatenate([pdot.reshape(-1), self._turn_gain * w])
 
     def positions(self, x: Array) -> Array:
         """(3N,) state -> (N, 2) virtual points p_i."""
@@ -230,6 +260,6 @@ class UnicycleTeam(ControlAffine):
         return True
 
 
-def unicycle_team(num_robots: int, ell: float = 0.1) -> UnicycleTeam:
+def unicycle_team(num_robots: int, ell: float = 0.1, scaled_turn_rate: bool = True) -> UnicycleTeam:
     """A team of `num_robots` unicycles through virtual points `ell` ahead of the axle."""
-    return UnicycleTeam(num_robots, ell)
+    return UnicycleTeam(num_robots, ell, scaled_turn_rate)

@@ -175,8 +175,9 @@ def hexagon_controller(settings: HexagonSettings = HexagonSettings()) -> Control
         radius = radius + 2 * settings.ell  # virtual points apart by r + 2 ell: centres by r
     bounds = None
     if unicycle:
-        # |v| <= speed_limit, |omega| <= omega_max: different units, so explicit bounds
-        bounds = (settings.speed_limit,) * NUM_ROBOTS + (settings.turn_rate_limit,) * NUM_ROBOTS
+        # |v| <= speed_limit, |omega| <= omega_max; the input's second block is ell omega
+        side = settings.ell * settings.turn_rate_limit
+        bounds = (settings.speed_limit,) * NUM_ROBOTS + (side,) * NUM_ROBOTS
     safety = None
     if radius is not None or bounds is not None:
         safety = safety_constraints(
@@ -337,3 +338,42 @@ def run_hexagon(settings: HexagonSettings = HexagonSettings()) -> dict:
         "wall_s": wall_s,
         **extra,
     }
+
+
+def random_hexagon_teams(
+    num_teams: int, seed: int = 0, min_separation: float = 0.45, extent: float = 2.0,
+    l: float = 1e-3, kappa: float = 10.0,
+) -> Scenario:
+    """A batch of random 6-robot teams with the hexagon's four tasks, for Monte-Carlo runs.
+
+    Each team gets initial positions uniform in [-extent, extent]^2 (redrawn until every
+    pair is at least `min_separation` apart, so a safety radius below it starts safe),
+    three goals uniform in the same square, and one of the three hexagon stacks (cycled),
+    held for the whole run.
+
+    Returns:
+        a `Scenario` whose leaves have a leading axis `num_teams` (for `simulate_batch`).
+    """
+    from prioqp_jax.simulate import stack_scenarios
+
+    if int(num_teams) < 1:
+        raise ValueError(f"num_teams must be >= 1, got {num_teams}")
+    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    rng = np.random.default_rng(seed)
+    W = hexagon_weights()
+    schedules = [make_schedule([(0.0, lv)], 4, l, num_rows=3, dtype=dtype)
+                 for _, lv in HEXAGON_STACKS]
+    teams = []
+    while len(teams) < num_teams:
+        p = rng.uniform(-extent, extent, (NUM_ROBOTS, 2))
+        if min_pair_distance(p) < min_separation:
+            continue
+        goals = rng.uniform(-extent, extent, (3, 2))
+        tasks = (formation_task(W),) + tuple(
+            go_to_goal_task(j, jnp.asarray(goals[j], dtype), NUM_ROBOTS) for j in range(3)
+        )
+        tasks = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), tasks)
+        teams.append(Scenario(x0=jnp.asarray(p.reshape(-1), dtype), tasks=tasks,
+                              schedule=schedules[len(teams) % 3],
+                              kappa=jnp.asarray(kappa, dtype)))
+    return stack_scenarios(teams)

@@ -71,3 +71,31 @@ def test_hexagon_command_writes_json_and_figures(tmp_path):
     assert len(data["positions"][0]) == 6 and len(data["J"][0]) == 4
     for png in ("hexagon_snapshots.png", "hexagon_values.png"):
         assert (tmp_path / png).stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["hexagon", "--out", "x", "--robot", "quadrotor"],
+        ["hexagon", "--out", "x", "--safety-radius", "-0.3"],
+        ["compare"],  # --out missing
+        ["compare", "--out", "x", "--timing-states", "0"],
+    ],
+)
+def test_issue6_options_reject_bad_values_in_one_line(args, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(args)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("prioqp: error:") and "\n" not in err
+
+
+def test_safety_radius_too_large_is_a_one_line_error(capsys, tmp_path):
+    # dt = 0.007 does not divide 45 s; a radius of 1.6 exceeds the hexagon's side (and the
+    # initial closest pair, 1.51): both caught by the settings before anything runs
+    assert main(["hexagon", "--out", str(tmp_path), "--safety-radius", "0.99",
+                 "--dt", "0.007"]) == 2
+    assert main(["hexagon", "--out", str(tmp_path), "--safety-radius", "1.6"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert all(e.startswith("prioqp: error:") for e in err) and "safety_radius" in err[-1]
+    assert "compare" in build_parser().format_help()

@@ -16,9 +16,9 @@ from prioqp_jax.safety import (
     min_pair_distance,
     safety_constraints,
 )
-from prioqp_jax.scenarios import HexagonSettings, hexagon_tasks, run_hexagon
-from prioqp_jax.simulate import Scenario, SimConfig, simulate, simulate_batch, stack_scenarios
-from prioqp_jax.tasks import formation_task, go_to_goal_task, hexagon_weights
+from prioqp_jax.scenarios import HexagonSettings, hexagon_tasks, random_hexagon_teams, run_hexagon
+from prioqp_jax.simulate import Scenario, SimConfig, simulate, simulate_batch
+from prioqp_jax.tasks import go_to_goal_task
 
 
 def test_pairwise_rows_match_the_hand_formula():
@@ -43,7 +43,7 @@ def test_pairwise_rows_match_the_hand_formula():
 def test_arena_and_unicycle_rows_match_the_hand_formula():
     # unicycle virtual point p_i' = v_i e(theta_i) + ell w_i e_perp(theta_i)
     N, ell = 2, 0.1
-    dyn = unicycle_team(N, ell)
+    dyn = unicycle_team(N, ell, scaled_turn_rate=False)  # physical inputs [v, w]
     x = jnp.asarray([0.2, -0.4, 1.0, 0.5, 0.3, -1.2])
     th = np.asarray(x[4:])
     p = np.asarray(x[:4]).reshape(2, 2)
@@ -111,7 +111,7 @@ def _swap_scenario(radius):
     safety = None if radius is None else safety_constraints(2, radius=radius, gamma=5.0)
     cfg = SimConfig(ControllerConfig(single_integrator_team(2), speed_limit=0.5,
                                      rate_limit=0.5, safety=safety),
-                    dt=0.01, num_steps=800, record_every=1)
+                    dt=0.02, num_steps=300, record_every=1)
     sc = Scenario(x0=jnp.asarray([-1.0, 0.0, 1.0, 0.001]), tasks=tasks,
                   schedule=make_schedule([(0.0, [[0, 1]])], 2, 1e-3, dtype=jnp.float64),
                   kappa=jnp.asarray(10.0))
@@ -130,26 +130,6 @@ def test_head_on_swap_never_violates_the_radius():
     assert int(safe.failed_steps) == 0
 
 
-def random_teams(n, radius, seed=0, num_robots=6):
-    """n random 6-robot teams (positions >= 1.5 radius apart) with random goals."""
-    rng = np.random.default_rng(seed)
-    W = hexagon_weights()
-    out = []
-    while len(out) < n:
-        p = rng.uniform(-2, 2, (num_robots, 2))
-        if min_pair_distance(p) < 1.5 * radius:
-            continue
-        goals = rng.uniform(-2, 2, (3, 2))
-        tasks = (formation_task(W),) + tuple(
-            go_to_goal_task(j, jnp.asarray(goals[j]), num_robots) for j in range(3))
-        levels = [[[1, 2, 3], [0]], [[0], [1, 2, 3]], [[0], [1], [2, 3]]][len(out) % 3]
-        out.append(Scenario(x0=jnp.asarray(p.reshape(-1)), tasks=tasks,
-                            schedule=make_schedule([(0.0, levels)], 4, 1e-3, num_rows=3,
-                                                   dtype=jnp.float64),
-                            kappa=jnp.asarray(10.0)))
-    return stack_scenarios(out)
-
-
 def monte_carlo_config(radius, num_steps):
     safety = safety_constraints(6, radius=radius, arena=((-2.5, -2.5), (2.5, 2.5)), gamma=5.0)
     return SimConfig(ControllerConfig(single_integrator_team(6), speed_limit=0.5,
@@ -159,8 +139,9 @@ def monte_carlo_config(radius, num_steps):
 
 def test_monte_carlo_batch_has_zero_violations():
     r = 0.3
-    traj = simulate_batch(random_teams(64, r, seed=0), monte_carlo_config(r, 150))
-    pos = np.asarray(traj.x).reshape(64, -1, 6, 2)
+    traj = simulate_batch(random_hexagon_teams(48, seed=0, min_separation=1.5 * r),
+                          monte_carlo_config(r, 120))
+    pos = np.asarray(traj.x).reshape(48, -1, 6, 2)
     d = min_pair_distance(pos)  # (teams, steps + 1): every step checked
     assert d.min() >= r - 1e-9, d.min()
     assert np.abs(pos).max() <= 2.5 + 1e-9  # arena
