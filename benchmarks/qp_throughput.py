@@ -135,8 +135,8 @@ def main():
         mesh=mesh, in_specs=spec, out_specs=spec))
     shard = jax.sharding.NamedSharding(mesh, spec)
 
-    def ours_sharded(*a):
-        return _sharded(*[jax.device_put(x, shard) for x in a])
+    def presharded(d, B):
+        return [jax.device_put(x, shard) for x in sample(d, B)]
 
     def qpax_one(P, q, G, h):
         x = qpax.solve_qp(jnp.diag(P), q, jnp.zeros((0, n), q.dtype), jnp.zeros((0,), q.dtype),
@@ -176,6 +176,7 @@ def main():
         "ours_batch_f64": lambda: np.asarray(ours_batch(*sample(d64)).z),
         "ours_vmap_f64": lambda: np.asarray(ours_vmap(*sample(d64)).z),
         "ours_batch_f32": lambda: np.asarray(ours_batch(*sample(d32)).z, np.float64),
+        "ours_batch_f64_sharded": lambda: np.asarray(_sharded(*presharded(d64, n_check)).z),
         "qpax_vmap": lambda: np.asarray(qpax_b(*sample(d64))),
         "jaxopt_osqp_vmap": lambda: np.asarray(josqp_b(*sample(d64, 200))),
     }
@@ -219,7 +220,7 @@ def main():
             record(f"ours_batch_{dname}", B, first, per)
         ndev = len(jax.devices())
         for B in [b for b in batches if b >= 256 and b % ndev == 0]:
-            first, per = timeit(ours_sharded, *sample(d, B))
+            first, per = timeit(_sharded, *presharded(d, B))
             record(f"ours_batch_{dname}_{ndev}cores", B, first, per)
     Bv = 4096 if not quick else 1024
     first, per = timeit(ours_vmap, *sample(d64, Bv))

@@ -40,8 +40,7 @@ def _check_against_reference(batch, sol, solver="daqp", tol=1e-8, max_cert=0.015
 # With speed limits and l ~ 1e-6 the slacks reach 1/l^levels: DAQP and quadprog fail on
 # ~8% of those, and we flag ~10% INACCURATE (see the README note).
 @pytest.mark.parametrize("N,M,speed,tol,flag,rfail", [
-    (2, 2, False, 1e-8, 0.0, 0.0), (6, 4, False, 1e-8, 0.0, 0.0),
-    (6, 4, True, 1e-8, 0.15, 0.12), (3, 8, False, 1e-7, 0.02, 0.01)])
+    (6, 4, True, 1e-8, 0.15, 0.12)])  # without speed limits: tests/test_qp_family.py
 def test_controller_family_small_vs_daqp(N, M, speed, tol, flag, rfail):
     rng = np.random.default_rng(N * 100 + M + speed)
     batch = controller_family(rng, 300, N, M, speed_limits=speed)

@@ -381,7 +381,7 @@ def solve_active_set(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, e
             QPStatus.NOT_CONVEX,
             jnp.where(
                 conv,
-                jnp.where(perr <= 1e3 * tol, QPStatus.SOLVED, QPStatus.INACCURATE),
+                jnp.where(perr <= 50 * tol, QPStatus.SOLVED, QPStatus.INACCURATE),
                 jnp.where(infeas, QPStatus.PRIMAL_INFEASIBLE, QPStatus.MAX_ITER),
             ),
         ),

@@ -206,7 +206,7 @@ def _chunk_solve(P, q, G, h, y0, *, warm, max_iter, tol, eps, refine, polish_ste
     status = jnp.where(
         ~finite, QPStatus.NONFINITE_INPUT,
         jnp.where(~pd_ok, QPStatus.NOT_CONVEX,
-                  jnp.where(done, jnp.where(perr <= 1e3 * tol, QPStatus.SOLVED,
+                  jnp.where(done, jnp.where(perr <= 50 * tol, QPStatus.SOLVED,
                                             QPStatus.INACCURATE),
                             jnp.where(infeas, QPStatus.PRIMAL_INFEASIBLE,
                                       QPStatus.MAX_ITER)))).astype(jnp.int32)

@@ -29,18 +29,14 @@ def solve_osqp(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol):
     # jaxopt wants at least one inequality row: a zero row 0 <= 1 is harmless.
     Gs = jnp.where(good, G, 0.0) if m > 0 else jnp.zeros((1, n), dtype)
     hs = jnp.where(good, h, 1.0) if m > 0 else jnp.ones((1,), dtype)
-    solver = OSQP(tol=tol, maxiter=max_iter, check_primal_dual_infeasability=True,
-                  implicit_diff=False, jit=True)
+    # jaxopt's own implicit differentiation is not used: solve_qp wraps every method in the
+    # same KKT VJP (prioqp_jax.qp.diff).
+    solver = OSQP(tol=tol, maxiter=max_iter, check_primal_dual_infeasability=False)  # false positives at tight tol
     params_eq = (jnp.where(good, A, 0.0), jnp.where(good, b, 0.0)) if p > 0 else None
-    init = None
-    if warm:
-        from jaxopt._src.base import KKTSolution  # noqa: PLC0415
-
-        yi = y0_ineq if m > 0 else jnp.zeros((1,), dtype)
-        init = KKTSolution(primal=jnp.zeros((n,), dtype),
-                           dual_eq=y0_eq if p > 0 else None, dual_ineq=yi)
-        init = None  # jaxopt's OSQP init needs its internal box form; cold start is robust
-    out = solver.run(init_params=init, params_obj=(Pm, q_s), params_eq=params_eq,
+    # Warm start is not forwarded: jaxopt's OSQP warm start needs its internal box-form
+    # iterates, which a QPSolution does not carry; ADMM from a cold start is robust.
+    del y0_ineq, y0_eq, warm
+    out = solver.run(params_obj=(Pm, q_s), params_eq=params_eq,
                      params_ineq=(Gs, hs))
     z = jnp.where(good, out.params.primal, 0.0)
     z = jnp.where(jnp.isfinite(z), z, 0.0)
