@@ -17,7 +17,7 @@ from pathlib import Path
 
 #: Modules that add their own subcommands: each defines add_subcommands(subparsers), and
 #: each subcommand sets `func(args) -> int` (raising ValueError on bad input).
-_COMMAND_MODULES = ("prioqp_jax.learning.commands", "prioqp_jax.compare")
+_COMMAND_MODULES = ("prioqp_jax.learning.commands", "prioqp_jax.compare", "prioqp_jax.montecarlo")
 
 
 class _Parser(argparse.ArgumentParser):

@@ -1,0 +1,114 @@
+"""Shard a batch of teams over all devices with `jax.sharding`.
+
+Teams are independent, so the batch axis is split over a 1-D device mesh (axis name
+``"teams"``) and every device runs `jax.vmap(_simulate)` on its slice: no communication
+inside the rollout, and the result is identical to a single-device run (same per-lane
+program, same arithmetic). The batch must be a multiple of the device count;
+`pad_to_multiple` pads it by repeating the first team, and the caller drops the padding.
+
+Single host, several devices (GPUs, or CPU with
+``XLA_FLAGS=--xla_force_host_platform_device_count=2``)::
+
+    from prioqp_jax.distributed import simulate_sharded
+    traj = simulate_sharded(scenarios, config)          # uses jax.devices()
+
+Several hosts: call ``jax.distributed.initialize()`` on every host first (coordinator
+address, process count and id come from the cluster environment or arguments); then
+``jax.devices()`` lists every host's devices, the mesh spans them, and each host passes the
+same global batch (or builds it with `jax.make_array_from_process_local_data`).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from prioqp_jax.simulate import Scenario, SimConfig, Trajectory, _simulate
+
+AXIS = "teams"
+
+
+def team_mesh(devices=None) -> Mesh:
+    """A 1-D mesh over `devices` (default: all of `jax.devices()`) with axis ``"teams"``."""
+    devices = jax.devices() if devices is None else list(devices)
+    if not devices:
+        raise ValueError("devices must hold at least one device")
+    return Mesh(np.asarray(devices), (AXIS,))
+
+
+def batch_size(tree) -> int:
+    """The leading (team) axis length shared by every leaf of `tree`."""
+    sizes = {np.shape(a)[0] for a in jax.tree_util.tree_leaves(tree)}
+    if len(sizes) != 1:
+        raise ValueError(f"every leaf must share one leading batch axis, got sizes {sizes}")
+    return sizes.pop()
+
+
+def pad_to_multiple(tree, multiple: int):
+    """Pad the leading axis of every leaf to a multiple of `multiple` (repeat entry 0).
+
+    Returns:
+        (padded tree, original batch size B).
+    """
+    B = batch_size(tree)
+    pad = -B % int(multiple)
+    if pad == 0:
+        return tree, B
+
+    def grow(a):
+        a = jnp.asarray(a)
+        return jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
+
+    return jax.tree_util.tree_map(grow, tree), B
+
+
+def shard_teams(tree, mesh: Mesh):
+    """Place `tree` (leading axis = teams) on `mesh`, split along the teams axis."""
+    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+    return jax.device_put(tree, sharding)
+
+
+@functools.lru_cache(maxsize=32)
+def sharded_simulator(config: SimConfig, mesh: Mesh):
+    """A jitted `scenarios -> Trajectory` with teams sharded over `mesh` (in and out).
+
+    Args:
+        config: static rollout settings.
+        mesh: a mesh from `team_mesh`.
+
+    Cached on (config, mesh), so repeated calls reuse one compiled program.
+
+    Returns:
+        A function taking a batched `Scenario` whose batch is a multiple of the mesh size;
+        lower it once (``.lower(s).compile()``) to time compilation apart.
+    """
+    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+    return jax.jit(
+        lambda s: jax.vmap(lambda one: _simulate(one, config))(s),
+        in_shardings=(sharding,),
+        out_shardings=sharding,
+    )
+
+
+def simulate_sharded(scenarios: Scenario, config: SimConfig, devices=None) -> Trajectory:
+    """`simulate_batch` with the teams split over `devices` (default: all devices).
+
+    Args:
+        scenarios: batched `Scenario` (leading axis B on every leaf; any B: it is padded to
+            a multiple of the device count and the padding is dropped from the result).
+        config: static rollout settings.
+        devices: optional list of devices.
+
+    Returns:
+        `Trajectory` with leading axis B, sharded over the devices.
+    """
+    mesh = team_mesh(devices)
+    padded, B = pad_to_multiple(scenarios, mesh.size)
+    traj = sharded_simulator(config, mesh)(shard_teams(padded, mesh))
+    if batch_size(traj) != B:
+        traj = jax.tree_util.tree_map(lambda a: a[:B], traj)
+    return traj

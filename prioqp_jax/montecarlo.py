@@ -1,0 +1,440 @@
+"""Monte-Carlo study of Proposition 1 over random teams (`prioqp montecarlo`).
+
+Each team is the paper's 6-robot, 4-task problem (T1 hexagon formation, T2-T4 robots 1-3
+to goals) with random initial positions, goals, priority stack over the 4 tasks (one of
+the 74 ordered partitions into >= 2 levels), kappa and l. All teams run in one jitted,
+vmapped rollout, in chunks (one compile, a progress bar over chunks), sharded over every
+device (`prioqp_jax.distributed`).
+
+Proposition 1 says that with f0 = 0 and all constraints active, J(x(t)) -> N(K), i.e.
+||K J(x(t))|| -> 0. We record ||K J(x(0))|| and ||K J(x(T))|| per team.
+
+Two modes:
+
+``realizable``  the goals of robots 1-3 are the vertices of a randomly placed (rotated,
+    reflected, translated) hexagon, so all four tasks can be met at once: J = 0 lies in
+    the reachable set and every stack is realizable.
+``unrealizable``  the goals are drawn independently, so no hexagon meets two of them
+    (paper, remark after Proposition 1): the stack's relative values generally cannot be
+    achieved. The QP stays feasible (the slacks absorb the conflict); we report how far
+    the top-priority tasks end from their goals, compared with the realizable mode.
+
+Convergence criterion: ||K J(T)|| <= tol * ||K J(0)|| (relative, default tol = 1e-2). A
+relative test because J's scale differs by orders of magnitude between teams (a quartic
+formation energy of a scattered team is ~1e2-1e3, a goal distance ~1); 1e-2 because the
+rate limit (which keeps the QP well scaled) and the speed limit make the decay slow far
+from the goal, and the explicit step leaves an O(dt |u|^2) drift of the top task when
+lower tasks move along its level set, so K J settles near, not exactly at, 0.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from prioqp_jax.controller import ControllerConfig
+from prioqp_jax.dynamics import single_integrator_team
+from prioqp_jax.priority import PrioritySchedule, priority_selectors
+from prioqp_jax.scenarios import NUM_ROBOTS, hexagon_tasks
+from prioqp_jax.simulate import Scenario, SimConfig
+from prioqp_jax.tasks import hexagon_weights, worst_edge_error
+
+NUM_TASKS = 4
+MODES = ("realizable", "unrealizable")
+
+
+def ordered_partitions(num_tasks: int = NUM_TASKS, min_levels: int = 2) -> list:
+    """Every stack over `num_tasks` tasks: ordered set partitions with >= min_levels levels.
+
+    74 for 4 tasks and 2 levels (75 ordered partitions minus the single level, which has
+    no priority rows and so nothing for Proposition 1 to say).
+    """
+    out = []
+    for labels in itertools.product(range(num_tasks), repeat=num_tasks):
+        used = sorted(set(labels))
+        if used != list(range(len(used))) or len(used) < min_levels:
+            continue  # each level label 0..L-1 must be used: one stack, counted once
+        out.append(tuple(tuple(i for i in range(num_tasks) if labels[i] == lv)
+                         for lv in range(len(used))))
+    return out
+
+
+def stack_tables(stacks, num_tasks: int = NUM_TASKS):
+    """Selectors of all `stacks`, padded to one row count R: (S, R, M) upper and lower."""
+    sels = [priority_selectors(lv, num_tasks) for lv in stacks]
+    R = max(u.shape[0] for u, _ in sels)
+
+    def pad(a):
+        return np.concatenate([a, np.zeros((R - a.shape[0], num_tasks))], axis=0)
+
+    return (np.stack([pad(u) for u, _ in sels]), np.stack([pad(w) for _, w in sels]))
+
+
+def hexagon_vertices(side: float = 1.0) -> np.ndarray:
+    """(6, 2) robots 1..6 on a regular hexagon of side `side`, in order (the W's layout)."""
+    ang = np.arange(NUM_ROBOTS) * np.pi / 3
+    return side * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+
+
+@dataclass(frozen=True)
+class MonteCarloSettings:
+    """Knobs of the study.
+
+    Attributes:
+        teams: number of random teams N.
+        mode: "realizable" or "unrealizable" (see the module docstring).
+        value_functions: "learned" (shipped networks) or "analytic".
+        dt, num_steps: integration step and number of steps (horizon dt * num_steps).
+        chunk: teams per compiled call (progress-bar granularity; a multiple of the
+            device count is used).
+        box: initial positions and goal-hexagon centres are uniform in [-box, box]^2.
+        kappa_range, l_range: log-uniform ranges of kappa and l.
+        speed_limit: per-component speed bound (the rate limit is set equal to it).
+        tolerance: relative convergence tolerance on ||K J(T)|| / ||K J(0)||.
+        seed: PRNG seed (the same seed gives the same teams in both modes, except goals).
+        dtype: "float32" or "float64".
+    """
+
+    teams: int = 10_000
+    mode: str = "realizable"
+    value_functions: str = "learned"
+    dt: float = 0.05
+    num_steps: int = 400
+    chunk: int = 1000
+    box: float = 2.0
+    kappa_range: tuple = (1.0, 100.0)
+    l_range: tuple = (1e-3, 1e-1)
+    speed_limit: float = 0.5
+    tolerance: float = 1e-2
+    seed: int = 0
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        if int(self.teams) < 1:
+            raise ValueError(f"teams must be >= 1, got {self.teams}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.value_functions not in ("learned", "analytic"):
+            raise ValueError(f"value_functions must be 'learned' or 'analytic', "
+                             f"got {self.value_functions!r}")
+        if not 0 < self.dt <= 0.1:
+            raise ValueError(f"dt must be in (0, 0.1], got {self.dt}")
+        if int(self.num_steps) < 1:
+            raise ValueError(f"num_steps must be >= 1, got {self.num_steps}")
+        if int(self.chunk) < 1:
+            raise ValueError(f"chunk must be >= 1, got {self.chunk}")
+        if not self.box > 0:
+            raise ValueError(f"box must be positive, got {self.box}")
+        lo, hi = self.kappa_range
+        if not 0 < lo <= hi:
+            raise ValueError(f"kappa_range must satisfy 0 < lo <= hi, got {self.kappa_range}")
+        lo, hi = self.l_range
+        if not 0 < lo <= hi < 1:
+            raise ValueError(f"l_range must satisfy 0 < lo <= hi < 1, got {self.l_range}")
+        if not self.speed_limit > 0:
+            raise ValueError(f"speed_limit must be positive, got {self.speed_limit}")
+        if not 0 < self.tolerance < 1:
+            raise ValueError(f"tolerance must be in (0, 1), got {self.tolerance}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.dtype == "float64" and not jax.config.jax_enable_x64:
+            raise ValueError("dtype='float64' needs jax_enable_x64 (the prioqp CLI sets it)")
+
+    def sim_config(self) -> SimConfig:
+        controller = ControllerConfig(
+            dynamics=single_integrator_team(NUM_ROBOTS),
+            speed_limit=self.speed_limit,
+            rate_limit=self.speed_limit,
+        )
+        # record_every = num_steps: two frames (x(0), x(T)), so memory stays O(teams).
+        return SimConfig(controller=controller, dt=self.dt, num_steps=int(self.num_steps),
+                         record_every=int(self.num_steps))
+
+
+class TeamDraw(dict):
+    """NumPy arrays describing N random teams (a dict: x0, goals, stack, kappa, l)."""
+
+
+def draw_teams(settings: MonteCarloSettings, key: jax.Array) -> TeamDraw:
+    """Sample every team's data with one explicit key.
+
+    Args:
+        settings: the study's settings.
+        key: PRNG key.
+
+    Returns:
+        `TeamDraw` with x0 (N, 12), goals (N, 3, 2), stack (N,) index into
+        `ordered_partitions()`, kappa (N,), l (N,), all float64 / int NumPy.
+    """
+    N, b = int(settings.teams), float(settings.box)
+    k_x, k_c, k_r, k_f, k_g, k_s, k_k, k_l = jax.random.split(key, 8)
+    f64 = jnp.float32 if not jax.config.jax_enable_x64 else jnp.float64
+    x0 = jax.random.uniform(k_x, (N, NUM_ROBOTS * 2), f64, -b, b)
+    if settings.mode == "realizable":
+        centre = jax.random.uniform(k_c, (N, 1, 2), f64, -b, b)
+        th = jax.random.uniform(k_r, (N,), f64, 0.0, 2 * np.pi)
+        flip = jnp.where(jax.random.bernoulli(k_f, 0.5, (N,)), -1.0, 1.0)
+        rot = jnp.stack([jnp.stack([jnp.cos(th), -jnp.sin(th) * flip], -1),
+                         jnp.stack([jnp.sin(th), jnp.cos(th) * flip], -1)], -2)
+        verts = jnp.asarray(hexagon_vertices()[:3], f64)
+        goals = centre + jnp.einsum("nij,vj->nvi", rot, verts)
+    else:
+        goals = jax.random.uniform(k_g, (N, 3, 2), f64, -b, b)
+    S = len(ordered_partitions())
+    stack = jax.random.randint(k_s, (N,), 0, S)
+
+    def log_uniform(k, lo, hi):
+        return jnp.exp(jax.random.uniform(k, (N,), f64, np.log(lo), np.log(hi)))
+
+    kappa = log_uniform(k_k, *settings.kappa_range)
+    l = log_uniform(k_l, *settings.l_range)
+    return TeamDraw(x0=np.asarray(x0), goals=np.asarray(goals), stack=np.asarray(stack),
+                    kappa=np.asarray(kappa), l=np.asarray(l))
+
+
+def build_scenarios(draw: TeamDraw, settings: MonteCarloSettings, idx: np.ndarray) -> Scenario:
+    """A batched `Scenario` of the teams `idx` of `draw`, in `settings.dtype`."""
+    dtype = jnp.dtype(settings.dtype)
+    upper, lower = stack_tables(ordered_partitions())
+    template = hexagon_tasks(draw["goals"][0], settings.value_functions)
+    B = len(idx)
+
+    def cast(a):
+        a = jnp.asarray(a)
+        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+    tasks = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(cast(a), (B,) + jnp.shape(a)),
+                                   template)
+    goals = jnp.asarray(draw["goals"][idx], dtype)
+    tasks = (tasks[0],) + tuple(
+        t.replace(params={**t.params, "goal": goals[:, j]}) for j, t in enumerate(tasks[1:]))
+    s = draw["stack"][idx]
+    schedule = PrioritySchedule(
+        start_times=jnp.zeros((B, 1), dtype),
+        upper=jnp.asarray(upper[s][:, None], dtype),
+        lower=jnp.asarray(lower[s][:, None], dtype),
+        task_mask=jnp.ones((B, 1, NUM_TASKS), dtype),
+        l=jnp.asarray(draw["l"][idx], dtype),
+    )
+    return Scenario(x0=jnp.asarray(draw["x0"][idx], dtype), tasks=tasks, schedule=schedule,
+                    kappa=jnp.asarray(draw["kappa"][idx], dtype))
+
+
+def _task_errors(x: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    """(N, 4) interpretable errors: worst edge error (T1) and goal distances (T2-T4)."""
+    p = x.reshape(-1, NUM_ROBOTS, 2)
+    edge = worst_edge_error(p, hexagon_weights())
+    dist = np.linalg.norm(p[:, :3] - goals, axis=-1)
+    return np.concatenate([edge[:, None], dist], axis=1)
+
+
+def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
+                   progress: bool = True, devices=None) -> dict:
+    """Run the study and return a JSON-ready dict (see `prioqp montecarlo --help`).
+
+    Args:
+        settings: the study's settings.
+        key: PRNG key (default `jax.random.PRNGKey(settings.seed)`).
+        progress: show a tqdm bar over chunks.
+        devices: devices to shard the teams over (default all).
+
+    Returns:
+        dict with per-team initial_KJ_norm, final_KJ_norm, top_level_error, stack, kappa,
+        l, and the summary keys converged_fraction, tolerance, failed_steps, wall_s,
+        compile_s, and more (see the code).
+    """
+    from prioqp_jax.distributed import shard_teams, sharded_simulator, team_mesh
+
+    key = jax.random.PRNGKey(settings.seed) if key is None else key
+    draw = draw_teams(settings, key)
+    config = settings.sim_config()
+    mesh = team_mesh(devices)
+    N = int(settings.teams)
+    chunk = min(int(settings.chunk), N)
+    chunk += -chunk % mesh.size
+    fn = sharded_simulator(config, mesh)
+
+    t0 = time.perf_counter()
+    first = shard_teams(build_scenarios(draw, settings, np.arange(chunk) % N), mesh)
+    compiled = fn.lower(first).compile()
+    compile_s = time.perf_counter() - t0
+
+    starts = range(0, N, chunk)
+    if progress:
+        from tqdm import tqdm
+
+        starts = tqdm(starts, desc=f"montecarlo ({settings.mode})", unit="chunk")
+    J0, JT, xT, failed, iters, status = [], [], [], 0, 0, 0
+    wall_s = 0.0
+    for start in starts:
+        idx = np.arange(start, start + chunk)
+        real = idx < N
+        idx = np.where(real, idx, 0)  # pad the last chunk with team 0, dropped below
+        scen = shard_teams(build_scenarios(draw, settings, idx), mesh)
+        t0 = time.perf_counter()
+        traj = jax.block_until_ready(compiled(scen))
+        wall_s += time.perf_counter() - t0
+        vals = np.asarray(traj.values, np.float64)[real]
+        J0.append(vals[:, 0])
+        JT.append(vals[:, -1])
+        xT.append(np.asarray(traj.x, np.float64)[real][:, -1])
+        failed += int(np.asarray(traj.failed_steps)[real].sum())
+        iters = max(iters, int(np.asarray(traj.max_iterations)[real].max()))
+        status = max(status, int(np.asarray(traj.status)[real].max()))
+    J0, JT, xT = np.concatenate(J0), np.concatenate(JT), np.concatenate(xT)
+
+    upper, lower = stack_tables(ordered_partitions())
+    s = draw["stack"]
+    K = draw["l"][:, None, None] * lower[s] - upper[s]
+    kj0 = np.linalg.norm(np.einsum("nrm,nm->nr", K, J0), axis=1)
+    kjT = np.linalg.norm(np.einsum("nrm,nm->nr", K, JT), axis=1)
+    ratio = kjT / np.maximum(kj0, np.finfo(float).tiny)
+    converged = ratio <= settings.tolerance
+    stacks = ordered_partitions()
+    errors = _task_errors(xT, draw["goals"])
+    top = np.array([errors[n, list(stacks[s[n]][0])].max() for n in range(N)])
+    team_steps = N * int(settings.num_steps)
+
+    def q(a):
+        return {p: float(np.quantile(a, p / 100)) for p in (50, 90, 99, 100)}
+
+    return {
+        "settings": {**asdict(settings), "num_devices": mesh.size,
+                     "horizon_s": settings.dt * settings.num_steps},
+        "initial_KJ_norm": kj0.tolist(),
+        "final_KJ_norm": kjT.tolist(),
+        "KJ_ratio": ratio.tolist(),
+        "converged": converged.tolist(),
+        "converged_fraction": float(converged.mean()),
+        "tolerance": settings.tolerance,
+        "tolerance_kind": "relative: ||K J(T)|| <= tolerance * ||K J(0)||",
+        "converged_fraction_at": {str(t): float((ratio <= t).mean())
+                                  for t in (1e-1, 1e-2, 1e-3, 1e-4)},
+        "KJ_ratio_quantiles": q(ratio),
+        "top_level_error": top.tolist(),
+        "top_level_error_quantiles": q(top),
+        "top_level_error_meaning": ("max over the stack's top-level tasks of the worst "
+                                    "formation edge error (T1) or goal distance (T2-T4) at T"),
+        "final_task_errors_median": np.median(errors, axis=0).tolist(),
+        "stack": [[list(lv) for lv in stacks[i]] for i in s],
+        "kappa": draw["kappa"].tolist(),
+        "l": draw["l"].tolist(),
+        "failed_steps": failed,
+        "worst_status": status,
+        "max_qp_iterations": iters,
+        "compile_s": compile_s,
+        "wall_s": wall_s,
+        "team_steps_per_s": team_steps / wall_s if wall_s > 0 else None,
+        "backend": jax.default_backend(),
+        "jax_version": jax.__version__,
+    }
+
+
+def histogram_figure(result: dict, path) -> None:
+    """Histograms of log10 ||K J(T)|| / ||K J(0)|| and of the top-level error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ratio = np.maximum(np.asarray(result["KJ_ratio"]), 1e-12)
+    top = np.maximum(np.asarray(result["top_level_error"]), 1e-8)
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax[0].hist(np.log10(ratio), bins=60, color="C0")
+    ax[0].axvline(np.log10(result["tolerance"]), color="k", ls="--",
+                  label=f"tolerance {result['tolerance']:g}")
+    ax[0].set_xlabel("log10 ||K J(T)|| / ||K J(0)||")
+    ax[0].set_ylabel("teams")
+    ax[0].legend()
+    ax[0].set_title(f"{result['settings']['mode']}: {100 * result['converged_fraction']:.1f}% "
+                    f"converged, {result['failed_steps']} failed steps")
+    ax[1].hist(np.log10(top), bins=60, color="C1")
+    ax[1].set_xlabel("log10 top-level task error at T (distance units)")
+    ax[1].set_title(f"N = {len(ratio)} teams, T = {result['settings']['horizon_s']:g} s")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def summary_lines(result: dict) -> list[str]:
+    """A few human-readable lines about a result."""
+    q = result["KJ_ratio_quantiles"]
+    t = result["top_level_error_quantiles"]
+    return [
+        f"{len(result['final_KJ_norm'])} teams ({result['settings']['mode']}): compiled in "
+        f"{result['compile_s']:.1f} s, ran in {result['wall_s']:.1f} s "
+        f"({result['team_steps_per_s']:.0f} team-steps/s); failed steps: "
+        f"{result['failed_steps']}",
+        f"converged fraction {result['converged_fraction']:.4f} at relative tolerance "
+        f"{result['tolerance']:g} (||KJ(T)||/||KJ(0)|| median {q[50]:.2e}, p90 {q[90]:.2e}, "
+        f"max {q[100]:.2e})",
+        f"top-level task error at T: median {t[50]:.3g}, p90 {t[90]:.3g}, max {t[100]:.3g}",
+    ]
+
+
+def _cmd_montecarlo(args) -> int:
+    settings = MonteCarloSettings(
+        teams=args.teams, mode=args.mode, value_functions=args.value_functions,
+        dt=args.dt, num_steps=args.steps, chunk=args.chunk, tolerance=args.tolerance,
+        seed=args.seed, dtype=args.dtype,
+    )
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    modes = MODES if args.mode == "both" else (args.mode,)
+    written = []
+    for mode in modes:
+        s = MonteCarloSettings(**{**asdict(settings), "mode": mode})
+        result = run_montecarlo(s, progress=not args.no_progress)
+        name = "montecarlo.json" if mode == "realizable" else "montecarlo_unrealizable.json"
+        with open(out / name, "w") as f:
+            json.dump(result, f)
+        fig = out / name.replace(".json", "_hist.png")
+        histogram_figure(result, fig)
+        written += [out / name, fig]
+        for line in summary_lines(result):
+            print(line)
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def add_subcommands(subparsers) -> None:
+    """Register `prioqp montecarlo` on the CLI's subparsers."""
+    from prioqp_jax.cli import _positive_float, _positive_int, _unit_interval
+
+    p = subparsers.add_parser(
+        "montecarlo",
+        help="Monte-Carlo study of Proposition 1 over N random teams",
+        description=(
+            "Run N random 6-robot teams (initial positions, goals, priority stacks over the "
+            "4 hexagon tasks, kappa, l) in one jitted, vmapped, device-sharded run and write "
+            "DIR/montecarlo.json (realizable stacks: goals on a random hexagon) and/or "
+            "DIR/montecarlo_unrealizable.json (independent goals), each with a histogram."
+        ),
+    )
+    p.add_argument("--teams", type=_positive_int, default=10_000,
+                   help="number of random teams (default 10000)")
+    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument("--mode", choices=(*MODES, "both"), default="realizable",
+                   help="realizable stacks, unrealizable stacks, or both (default realizable)")
+    p.add_argument("--value-functions", choices=("learned", "analytic"), default="learned",
+                   help="task value functions (default: the shipped learned networks)")
+    p.add_argument("--dt", type=_positive_float, default=0.05, help="step in s (default 0.05)")
+    p.add_argument("--steps", type=_positive_int, default=400,
+                   help="number of steps (default 400, i.e. 20 s)")
+    p.add_argument("--chunk", type=_positive_int, default=1000,
+                   help="teams per compiled call (default 1000)")
+    p.add_argument("--tolerance", type=_unit_interval, default=1e-2,
+                   help="relative tolerance on ||KJ(T)||/||KJ(0)|| (default 1e-2)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
+                   help="arithmetic of the rollout (default float32)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_montecarlo)
