@@ -105,16 +105,16 @@ class MonteCarloSettings:
     teams: int = 10_000
     mode: str = "realizable"
     value_functions: str = "learned"
-    dt: float = 0.05
-    num_steps: int = 400
-    chunk: int = 1000
+    dt: float = 0.1
+    num_steps: int = 120
+    chunk: int = 500
     box: float = 2.0
     kappa_range: tuple = (1.0, 100.0)
-    l_range: tuple = (1e-3, 1e-1)
+    l_range: tuple = (1e-2, 1e-1)
     speed_limit: float = 0.5
     tolerance: float = 1e-2
     seed: int = 0
-    dtype: str = "float32"
+    dtype: str = "float64"
 
     def __post_init__(self):
         if int(self.teams) < 1:
@@ -426,15 +426,16 @@ def add_subcommands(subparsers) -> None:
                    help="realizable stacks, unrealizable stacks, or both (default realizable)")
     p.add_argument("--value-functions", choices=("learned", "analytic"), default="learned",
                    help="task value functions (default: the shipped learned networks)")
-    p.add_argument("--dt", type=_positive_float, default=0.05, help="step in s (default 0.05)")
-    p.add_argument("--steps", type=_positive_int, default=400,
-                   help="number of steps (default 400, i.e. 20 s)")
-    p.add_argument("--chunk", type=_positive_int, default=1000,
-                   help="teams per compiled call (default 1000)")
+    p.add_argument("--dt", type=_positive_float, default=0.1, help="step in s (default 0.1)")
+    p.add_argument("--steps", type=_positive_int, default=120,
+                   help="number of steps (default 120, i.e. 12 s)")
+    p.add_argument("--chunk", type=_positive_int, default=500,
+                   help="teams per compiled call (default 500)")
     p.add_argument("--tolerance", type=_unit_interval, default=1e-2,
                    help="relative tolerance on ||KJ(T)||/||KJ(0)|| (default 1e-2)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
-    p.add_argument("--dtype", choices=("float32", "float64"), default="float32",
-                   help="arithmetic of the rollout (default float32)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float64",
+                   help="arithmetic of the rollout (default float64: in float32 the QP "
+                        "reports INACCURATE on ~20%% of teams)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_montecarlo)

@@ -1,0 +1,67 @@
+"""Teams sharded over two (forced) CPU devices give the single-device result.
+
+The device count must be set before jax is imported, and conftest has already imported
+jax in this process, so the check runs in a subprocess with
+XLA_FLAGS=--xla_force_host_platform_device_count=2.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+
+from prioqp_jax.distributed import pad_to_multiple
+
+SCRIPT = textwrap.dedent(
+    """
+    import json
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from prioqp_jax.distributed import simulate_sharded
+    from prioqp_jax.montecarlo import MonteCarloSettings, build_scenarios, draw_teams
+
+    assert len(jax.devices()) == 2, jax.devices()
+    s = MonteCarloSettings(teams=5, value_functions="analytic", dt=0.05, num_steps=20)
+    draw = draw_teams(s, jax.random.PRNGKey(1))
+    scen = build_scenarios(draw, s, np.arange(5))   # odd batch: exercises the padding
+    two = simulate_sharded(scen, s.sim_config())
+    one = simulate_sharded(scen, s.sim_config(), devices=jax.devices()[:1])
+    print(json.dumps({
+        "devices_two": len(two.x.sharding.device_set),
+        "devices_one": len(one.x.sharding.device_set),
+        "shape": list(two.x.shape),
+        "max_abs_diff": float(np.max(np.abs(np.asarray(two.x) - np.asarray(one.x)))),
+        "max_abs_diff_values": float(np.max(np.abs(np.asarray(two.values)
+                                                   - np.asarray(one.values)))),
+        "failed": int(np.asarray(two.failed_steps).sum()),
+        "moved": float(np.max(np.abs(np.asarray(two.x[:, -1]) - np.asarray(two.x[:, 0])))),
+    }))
+    """
+)
+
+
+def test_sharded_equals_single_device():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["devices_two"] == 2 and r["devices_one"] == 1
+    assert r["shape"] == [5, 2, 12]
+    assert r["failed"] == 0
+    assert r["moved"] > 0.1  # the teams really moved, so agreement is not trivial
+    assert r["max_abs_diff"] <= 1e-12 and r["max_abs_diff_values"] <= 1e-10
+
+
+def test_pad_to_multiple():
+    tree = {"a": np.arange(5.0), "b": np.ones((5, 2))}
+    padded, B = pad_to_multiple(tree, 4)
+    assert B == 5 and padded["a"].shape == (8,) and padded["b"].shape == (8, 2)
+    np.testing.assert_array_equal(np.asarray(padded["a"]), [0, 1, 2, 3, 4, 0, 0, 0])
+    same, B = pad_to_multiple(tree, 5)
+    assert B == 5 and same["a"].shape == (5,)
