@@ -230,7 +230,7 @@ def lexicographic_control(
     init: QPSolution | None = None,
     *,
     reg: float = 1e-6,
-    tol: float = 1e-6,
+    tol: float = 1e-5,
 ) -> BaselineOutput:
     """Strict lexicographic prioritization: L + 1 QPs in sequence (module docstring).
 

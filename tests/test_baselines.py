@@ -1,6 +1,5 @@
 """Baselines: lexicographic cascade and weighted sum against quadprog and hand-derived answers."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -30,7 +29,7 @@ def qp_min(P, G, h):
     return quadprog.solve_qp(P, np.zeros(len(P)), -G.T, -h, 0)[0]
 
 
-def cascade_oracle(config, x, tasks, levels, reg=1e-6, tol=1e-6):
+def cascade_oracle(config, x, tasks, levels, reg=1e-6, tol=1e-5):
     """The lexicographic definition written again in NumPy and solved by quadprog.
 
     Level k: min ||delta_k||^2 + reg ||u||^2 over (u, delta_k) s.t. level k's task rows,
@@ -83,10 +82,11 @@ def test_lexicographic_hand_solution_two_opposite_goals():
     for top in (0, 1):
         lev = jnp.asarray(level_matrix([[top], [1 - top]], 2))
         out = lexicographic_control(config, jnp.zeros(2), tasks, lev)
-        np.testing.assert_allclose(out.u, g[top], atol=1e-5)
-        assert abs(float(out.delta[top])) <= 1e-5
+        # held to within tol (1 + |delta^*|) = 1e-5 of the top optimum delta^* ~ rho = 1e-6
+        np.testing.assert_allclose(out.u, g[top], atol=3e-5)
+        assert abs(float(out.delta[top])) <= 3e-5
         # the lower task's slack is what is left: its row reads -n_top'u <= -1 + delta
-        np.testing.assert_allclose(out.delta[1 - top], 2.0, atol=1e-5)
+        np.testing.assert_allclose(out.delta[1 - top], 2.0, atol=3e-5)
 
 
 def test_weighted_matches_quadprog_with_hand_weights():
