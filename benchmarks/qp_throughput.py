@@ -87,11 +87,12 @@ def main():
                 python=platform.python_version(), cpu_count=os.cpu_count(),
                 jax=jax.__version__, devices=[str(d) for d in jax.devices()],
                 load_avg=os.getloadavg())
-    for mod in ("jaxopt", "daqp", "quadprog", "osqp", "qpax"):
+    from importlib.metadata import PackageNotFoundError, version
+
+    for mod in ("jaxlib", "jaxopt", "daqp", "quadprog", "osqp", "qpax", "numpy"):
         try:
-            m = __import__(mod)
-            info[mod] = getattr(m, "__version__", "?")
-        except ImportError:
+            info[mod] = version(mod)
+        except PackageNotFoundError:
             info[mod] = None
     log("machine:", info)
 
@@ -125,7 +126,8 @@ def main():
     def sample(d, k=n_check):
         return [x[:k] for x in d]
 
-    ours_batch = jax.jit(lambda P, q, G, h: solve_qp_batch(P, q, G, h, chunk=args.chunk))
+    def ours_batch(P, q, G, h):  # not wrapped in jit: solve_qp_batch dispatches per chunk
+        return solve_qp_batch(P, q, G, h, chunk=args.chunk)
     ours_vmap = jax.jit(jax.vmap(solve_qp))
 
     mesh = jax.make_mesh((len(jax.devices()),), ("x",))
@@ -219,7 +221,7 @@ def main():
             first, per = timeit(ours_batch, *sample(d, B))
             record(f"ours_batch_{dname}", B, first, per)
         ndev = len(jax.devices())
-        for B in [b for b in batches if b >= 256 and b % ndev == 0]:
+        for B in [b for b in batches if b >= args.target_batch // 8 and b % ndev == 0][:2]:
             first, per = timeit(_sharded, *presharded(d, B))
             record(f"ours_batch_{dname}_{ndev}cores", B, first, per)
     Bv = 4096 if not quick else 1024

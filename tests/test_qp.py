@@ -90,7 +90,7 @@ def test_nonfinite_input_gives_status_and_finite_z():
 
 def test_max_iter_gives_status_and_best_iterate():
     rng = np.random.default_rng(5)
-    batch = dense_family(rng, 1, 10, 30)
+    batch = dense_family(rng, 1, 8, 14)
     args = [jnp.asarray(x[0]) for x in batch]
     sol = solve_qp(*args, max_iter=1)
     assert int(sol.status) == QPStatus.MAX_ITER
@@ -170,8 +170,9 @@ def test_loop_vmap_jit_agree():
     data = list(map(jnp.asarray, batch))
     vm = jax.vmap(solve_qp)(*data)
     jt = _batched()(*data)
+    one_fn = jax.jit(solve_qp)
     for k in range(4):
-        one = jax.jit(solve_qp)(*[x[k] for x in data])
+        one = one_fn(*[x[k] for x in data])
         np.testing.assert_allclose(one.z, vm.z[k], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(one.z, jt.z[k], rtol=1e-12, atol=1e-12)
 
@@ -204,3 +205,23 @@ def test_no_recompile_on_new_data():
     n0 = f._cache_size()
     f(*[jnp.asarray(x[1]) for x in b])
     assert f._cache_size() == n0
+
+
+def test_cold_start_init_equals_cold_and_scan_carry():
+    from prioqp_jax.qp import cold_start
+
+    rng = np.random.default_rng(9)
+    batch = controller_family(rng, 1, 3, 3)
+    P, q, G, h, A, b = [jnp.asarray(x[0]) for x in batch]
+    a = solve_qp(P, q, G, h)
+    c = solve_qp(P, q, G, h, init=cold_start(q.shape[0], h.shape[0]))
+    np.testing.assert_array_equal(a.z, c.z)
+    assert int(a.iterations) == int(c.iterations)
+
+    def step(sol, dh):
+        new = solve_qp(P, q, G, h + dh, init=sol)
+        return new, new.iterations
+
+    hs = 1e-3 * jnp.asarray(rng.normal(size=(5,) + h.shape)) * (h != 0)
+    _, its = jax.jit(lambda hs: jax.lax.scan(step, cold_start(q.shape[0], h.shape[0]), hs))(hs)
+    assert int(its[0]) >= 1 and np.all(np.asarray(its[1:]) <= 2)

@@ -18,9 +18,9 @@ import jax.numpy as jnp
 from prioqp_jax.qp import active_set as _as
 from prioqp_jax.qp.batch import solve_qp_batch
 from prioqp_jax.qp.diff import differentiable as _differentiable
-from prioqp_jax.qp.solution import QPSolution, QPStatus
+from prioqp_jax.qp.solution import QPSolution, QPStatus, cold_start
 
-__all__ = ["QPSolution", "QPStatus", "solve_qp", "solve_qp_batch", "validate_qp"]
+__all__ = ["QPSolution", "QPStatus", "cold_start", "solve_qp", "solve_qp_batch", "validate_qp"]
 
 _METHODS = ("active_set", "osqp")
 
@@ -110,14 +110,15 @@ def solve_qp(P, q, G, h, A=None, b=None, *, method: str = "active_set",
             its multipliers; in a closed loop the active set rarely changes, so this usually
             finishes in one or two iterations).
         max_iter: iteration cap (static). Default ``3 (m + p) + 20`` (active set), 4000 (osqp).
-        tol: KKT tolerance on the scaled problem. Default 1e-11 (float64) / 2e-6 (float32)
-            for the active set, 1e-6 / 1e-4 for osqp.
+        tol: KKT tolerance on the scaled problem (rows of unit norm, data of order 1).
+            Default 1e-13 (float64) / 2e-6 (float32) for the active set, 1e-6 / 1e-4 for osqp.
 
     Returns:
         :class:`QPSolution` with ``z (n,)``, ``y_ineq (m,) >= 0``, ``y_eq (p,)``, ``status``,
         ``iterations``, ``kkt_residual``. Never NaN: non-finite data gives status
         ``NONFINITE_INPUT`` and ``z = 0``; hitting the cap gives ``MAX_ITER`` and the last
-        iterate.
+        iterate; an infeasible problem gives ``PRIMAL_INFEASIBLE``; a converged but
+        ill-conditioned one (huge multipliers) ``INACCURATE``. See ``QPStatus.message``.
 
     Raises:
         ValueError: wrong shapes (always, before tracing), a non-positive diagonal or a

@@ -289,4 +289,22 @@ def solve_qp_batch(P, q, G, h, *, init: QPSolution | None = None, max_iter: int 
     tol = _as.default_tol(dtype) if tol is None else float(tol)
     max_iter = _as.default_max_iter(m, 0) if max_iter is None else int(max_iter)
     chunk = int(max(1, min(chunk, B)))
-    return _solve_batch(P, q, G, h, y0, warm=warm, max_iter=max_iter, tol=tol, chunk=chunk)
+    if isinstance(q, jax.core.Tracer) or B <= chunk:
+        return _solve_batch(P, q, G, h, y0, warm=warm, max_iter=max_iter, tol=tol, chunk=chunk)
+    # Concrete inputs: dispatch one compiled chunk kernel per chunk from Python (asynchronous
+    # dispatch keeps the core busy). The program then compiles once per chunk shape instead
+    # of once per batch size, and each chunk stops as soon as its own lanes are done.
+    nch = -(-B // chunk)
+    pad = nch * chunk - B
+
+    def padded(x, fill):
+        return jnp.concatenate([x, jnp.full((pad,) + x.shape[1:], fill, x.dtype)]) if pad else x
+
+    Pp, qp_, Gp, hp, yp = padded(P, 1.0), padded(q, 0.0), padded(G, 0.0), padded(h, 1.0), \
+        padded(y0, 0.0)
+    outs = []
+    for c in range(nch):
+        sl = slice(c * chunk, (c + 1) * chunk)
+        outs.append(_solve_batch(Pp[sl], qp_[sl], Gp[sl], hp[sl], yp[sl], warm=warm,
+                                 max_iter=max_iter, tol=tol, chunk=chunk))
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:B], *outs)

@@ -87,3 +87,16 @@ class QPSolution(NamedTuple):
     def solved(self) -> jax.Array:
         """Boolean (array) ``status == SOLVED``."""
         return self.status == QPStatus.SOLVED
+
+
+def cold_start(n: int, m: int, p: int = 0, dtype=None) -> QPSolution:
+    """An all-zero :class:`QPSolution` usable as ``init``: warm-starting from it is exactly a
+    cold start. Handy as the initial carry of a ``lax.scan`` that feeds each step's solution
+    to the next (the carry then keeps one pytree structure)."""
+    import jax.numpy as jnp
+
+    dtype = jnp.zeros(()).dtype if dtype is None else dtype
+    return QPSolution(
+        z=jnp.zeros((n,), dtype), y_ineq=jnp.zeros((m,), dtype), y_eq=jnp.zeros((p,), dtype),
+        status=jnp.zeros((), jnp.int32), iterations=jnp.zeros((), jnp.int32),
+        kkt_residual=jnp.zeros((), dtype))
