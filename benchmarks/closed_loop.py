@@ -1,0 +1,317 @@
+"""Closed-loop throughput: team-steps per second of the hexagon scenario (learned tasks).
+
+One team-step = one control step of one 6-robot team: 4 learned value networks (value and
+gradient), the QP rows, one prioritized QP (16 variables, 32 rows), one Euler step.
+
+Measured, side by side in the same run (same machine load):
+    ours          `vmap(_simulate)` with the default active-set solver (`solve_qp`)
+    ours+osqp     the same pipeline with `solver_method="osqp"` (jaxopt's OSQP)
+    ours+qpax     the same rows and rollout, each QP solved by `qpax.solve_qp` (interior point)
+    numpy+osqp    a conventional loop: per step, rows from a jitted JAX function, then the
+                  `osqp` package (warm-started, matrices updated in place), one team
+over batch sizes and float32/float64, compile time apart; scaling in N robots and M tasks
+(M learned go-to-goal tasks on N robots); the achieved FLOP/s (XLA cost analysis of the
+compiled rollout) next to a matrix multiply measured in the same run.
+
+Before timing, every peer's final states are checked against ours (OSQP and qpax to their
+accuracy). Writes OUT/closed_loop.json and OUT/closed_loop.png.
+
+    python benchmarks/closed_loop.py [--quick] [--out results/benchmarks]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)  # scripts may; float32 runs cast their arrays
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from prioqp_jax.controller import ControllerConfig, build_qp  # noqa: E402
+from prioqp_jax.dynamics import single_integrator_team  # noqa: E402
+from prioqp_jax.priority import constant_schedule  # noqa: E402
+from prioqp_jax.scenarios import HexagonSettings, hexagon_problem  # noqa: E402
+from prioqp_jax.simulate import Scenario, SimConfig, _simulate  # noqa: E402
+
+DT = 0.01
+
+
+def cast(tree, dtype):
+    return jax.tree_util.tree_map(
+        lambda a: a.astype(dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
+        tree)
+
+
+def hexagon_batch(B: int, dtype, key) -> tuple[Scenario, SimConfig]:
+    scenario, config = hexagon_problem(HexagonSettings(value_functions="learned"))
+    scenario = cast(scenario, dtype)
+    batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), scenario)
+    x0 = scenario.x0 + 0.3 * jax.random.normal(key, (B, scenario.x0.shape[0]), dtype)
+    return batch.replace(x0=x0), config.controller
+
+
+def scaling_batch(N: int, M: int, B: int, dtype, key):
+    """M learned go-to-goal tasks (task j drives robot j mod N) on N robots."""
+    from prioqp_jax.learning import learned_go_to_goal_task
+
+    k1, k2 = jax.random.split(key)
+    goals = jax.random.uniform(k1, (M, 2), jnp.float64, -2, 2)
+    tasks = tuple(learned_go_to_goal_task(j % N, goals[j], N) for j in range(M))
+    half = M // 2
+    schedule = constant_schedule((tuple(range(half)), tuple(range(half, M))), M, 0.05)
+    x0 = jax.random.uniform(k2, (2 * N,), jnp.float64, -2, 2)
+    scen = cast(Scenario(x0=x0, tasks=tasks, schedule=schedule, kappa=jnp.asarray(10.0)), dtype)
+    batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), scen)
+    ctrl = ControllerConfig(dynamics=single_integrator_team(N), speed_limit=0.5, rate_limit=0.5)
+    return batch, ctrl
+
+
+def rollout_fn(controller: ControllerConfig, steps: int, solver: str):
+    """A jitted batched rollout returning final states and the failed-step count."""
+    if solver in ("ours", "ours+osqp"):
+        ctrl = controller if solver == "ours" else replace(controller, solver_method="osqp")
+        cfg = SimConfig(controller=ctrl, dt=DT, num_steps=steps, record_every=steps)
+
+        def run(s):
+            tr = jax.vmap(lambda one: _simulate(one, cfg))(s)
+            return tr.x[:, -1], jnp.sum(tr.failed_steps)
+
+        return jax.jit(run)
+    if solver == "ours+qpax":
+        import qpax
+
+        def one(s):
+            def step(x, k):
+                K, mask = s.schedule.at(k * DT)
+                qp, _ = build_qp(controller, x, s.tasks, K, s.kappa, mask)
+                n = qp.q.shape[0]
+                z, *_rest, converged, _ = qpax.solve_qp(
+                    jnp.diag(qp.P), qp.q, jnp.zeros((0, n), x.dtype), jnp.zeros((0,), x.dtype),
+                    qp.G, qp.h)
+                u = z[: controller.dynamics.control_dim]
+                return controller.dynamics.step(x, u, DT), ~jnp.asarray(converged).astype(bool)
+            x, bad = jax.lax.scan(step, s.x0, jnp.arange(steps))
+            return x, jnp.sum(bad)
+
+        def run(s):
+            x, bad = jax.vmap(one)(s)
+            return x, jnp.sum(bad)
+
+        return jax.jit(run)
+    raise ValueError(solver)
+
+
+def numpy_osqp_loop(scenario1: Scenario, controller: ControllerConfig, steps: int):
+    """The conventional per-step loop for one team: jitted rows, then the osqp package."""
+    import osqp
+    import scipy.sparse as sp
+
+    K, mask = scenario1.schedule.at(jnp.zeros((), scenario1.x0.dtype))  # one stack
+    rows = jax.jit(lambda x: build_qp(controller, x, scenario1.tasks, K, scenario1.kappa,
+                                      mask)[0])
+    x = np.asarray(scenario1.x0, np.float64)
+    qp = rows(jnp.asarray(x, scenario1.x0.dtype))
+    G = np.asarray(qp.G, np.float64)
+    pattern = sp.csc_matrix(np.ones_like(G))  # dense pattern: values change every step
+    solver = osqp.OSQP()
+    solver.setup(P=sp.diags(np.asarray(qp.P, np.float64)).tocsc(), q=np.asarray(qp.q, float),
+                 A=pattern, l=np.full(G.shape[0], -np.inf), u=np.asarray(qp.h, float),
+                 verbose=False, eps_abs=1e-6, eps_rel=1e-6, polish=True)
+    m = controller.dynamics.control_dim
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        qp = rows(jnp.asarray(x, scenario1.x0.dtype))
+        G = np.asarray(qp.G, np.float64)
+        solver.update(Ax=G.T.reshape(-1), u=np.asarray(qp.h, np.float64))  # CSC column order
+        res = solver.solve()
+        x = x + DT * res.x[:m]
+    return x, time.perf_counter() - t0
+
+
+def time_call(fn, arg, reps: int):
+    t0 = time.perf_counter()
+    compiled = fn.lower(arg).compile()
+    compile_s = time.perf_counter() - t0
+    out = jax.block_until_ready(compiled(arg))  # warm-up
+    best = np.inf
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(arg))
+        best = min(best, time.perf_counter() - t0)
+    flops = None
+    try:
+        ca = compiled.cost_analysis()
+        ca = ca[0] if isinstance(ca, list) else ca
+        flops = float(ca.get("flops", 0.0)) or None
+    except Exception:  # cost analysis is best-effort, backend dependent
+        pass
+    return out, compile_s, best, flops
+
+
+def matmul_gflops(n: int = 1024, dtype=jnp.float32) -> float:
+    a = jnp.ones((n, n), dtype)
+    f = jax.jit(lambda a: a @ a)
+    jax.block_until_ready(f(a))
+    best = np.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(a))
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="results/benchmarks")
+    ap.add_argument("--quick", action="store_true", help="small batches, few steps")
+    ap.add_argument("--steps", type=int, default=None)
+    args = ap.parse_args(argv)
+    quick = args.quick
+    steps = args.steps or (10 if quick else 50)
+    batches = [1, 64, 1024] if quick else [1, 16, 256, 4096, 65536]
+    peer_batches = [1, 64] if quick else [1, 256]
+    reps = 2 if quick else 3
+    key = jax.random.PRNGKey(0)
+    info = {"machine": platform.machine(), "processor": platform.processor(),
+            "cpus": os.cpu_count(), "python": platform.python_version(),
+            "jax": jax.__version__, "backend": jax.default_backend(),
+            "devices": len(jax.devices()), "loadavg_start": os.getloadavg(),
+            "steps_per_rollout": steps, "dt": DT, "quick": quick}
+    print(json.dumps(info))
+    results = {"info": info, "runs": [], "scaling": [], "agreement": {}}
+
+    # -- agreement before timing (float64, batch 4, and the numpy loop on team 0)
+    scen, ctrl = hexagon_batch(4, jnp.float64, key)
+    ref, bad = rollout_fn(ctrl, steps, "ours")(scen)
+    assert int(bad) == 0, "our pipeline reported failed steps"
+    for peer in ("ours+osqp", "ours+qpax"):
+        x, pbad = rollout_fn(ctrl, steps, peer)(scen)
+        diff = float(jnp.max(jnp.abs(x - ref)))
+        results["agreement"][peer] = {"max_abs_state_diff": diff, "failed_steps": int(pbad),
+                                      "agrees": diff < 1e-3}
+    one = jax.tree_util.tree_map(lambda a: a[0], scen)
+    x_np, _ = numpy_osqp_loop(one, ctrl, steps)
+    diff = float(np.max(np.abs(x_np - np.asarray(ref[0]))))
+    results["agreement"]["numpy+osqp"] = {"max_abs_state_diff": diff, "agrees": diff < 1e-3}
+    # A peer that disagrees (or reports failed steps) is still timed, but flagged here and
+    # in the JSON: its throughput is then not a like-for-like number.
+    print("agreement:", json.dumps(results["agreement"]))
+
+    results["matmul_gflops"] = {"float32": matmul_gflops(1024, jnp.float32),
+                                "float64": matmul_gflops(1024, jnp.float64)}
+    print("matmul GFLOP/s:", results["matmul_gflops"])
+
+    def record(solver, dtype, B, compile_s, run_s, flops, failed):
+        row = {"solver": solver, "dtype": dtype, "batch": B, "compile_s": compile_s,
+               "run_s": run_s, "team_steps_per_s": B * steps / run_s, "failed": failed,
+               "flops_per_team_step": None if flops is None else flops / (B * steps),
+               "gflops": None if flops is None else flops / run_s / 1e9}
+        results["runs"].append(row)
+        print(f"{solver:11s} {dtype:8s} B={B:6d}  compile {compile_s:6.1f} s  "
+              f"{row['team_steps_per_s']:12.0f} team-steps/s  failed {failed}", flush=True)
+
+    for dname, dtype in (("float32", jnp.float32), ("float64", jnp.float64)):
+        for B in batches:
+            scen, ctrl = hexagon_batch(B, dtype, key)
+            for solver in ("ours", "ours+osqp", "ours+qpax"):
+                if solver != "ours" and B not in peer_batches:
+                    continue
+                try:
+                    (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, solver), scen, reps)
+                except Exception as e:  # a peer that cannot run this case: say why, go on
+                    msg = f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"
+                    results["runs"].append({"solver": solver, "dtype": dname, "batch": B,
+                                            "error": msg})
+                    print(f"{solver:11s} {dname:8s} B={B:6d}  FAILED: {msg}", flush=True)
+                    continue
+                record(solver, dname, B, c, r, fl, int(bad))
+        scen, ctrl = hexagon_batch(1, dtype, key)
+        _, wall = numpy_osqp_loop(jax.tree_util.tree_map(lambda a: a[0], scen), ctrl, steps)
+        record("numpy+osqp", dname, 1, 0.0, wall, None, 0)
+
+    Bs = 64 if quick else 1024
+    for N in ((6, 24, 96) if quick else (6, 12, 24, 48, 96)):
+        for M in ((4, 16) if quick else (4, 8, 16)):
+            scen, ctrl = scaling_batch(N, M, Bs, jnp.float32, key)
+            (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, "ours"), scen, reps)
+            row = {"N": N, "M": M, "batch": Bs, "compile_s": c, "team_steps_per_s":
+                   Bs * steps / r, "failed": int(bad)}
+            results["scaling"].append(row)
+            print(f"scaling N={N:3d} M={M:2d}: {row['team_steps_per_s']:10.0f} team-steps/s "
+                  f"(compile {c:.1f} s, failed {row['failed']})", flush=True)
+    info["loadavg_end"] = os.getloadavg()
+
+    def best(solver, dtype):
+        rows = [r for r in results["runs"] if r["solver"] == solver and r["dtype"] == dtype
+                and "error" not in r]
+        return max(rows, key=lambda r: r["team_steps_per_s"]) if rows else None
+
+    ratios = {}
+    for dname in ("float32", "float64"):
+        ours = best("ours", dname)
+        for peer in ("ours+osqp", "ours+qpax", "numpy+osqp"):
+            p = best(peer, dname)
+            if p is None:
+                continue
+            # Ratios at the same batch for the JAX peers, best-vs-loop for the numpy loop.
+            same = [r for r in results["runs"] if r["solver"] == "ours" and r["dtype"] == dname
+                    and r["batch"] == p["batch"]]
+            ratios[f"{dname} ours/{peer} (batch {p['batch']})"] = (
+                same[0]["team_steps_per_s"] / p["team_steps_per_s"])
+        ratios[f"{dname} ours best (batch {ours['batch']}) / numpy+osqp"] = (
+            ours["team_steps_per_s"] / best("numpy+osqp", dname)["team_steps_per_s"])
+    results["ratios"] = ratios
+    for k, v in ratios.items():
+        print(f"ratio {k}: {v:.1f}x")
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "closed_loop.json").write_text(json.dumps(results, indent=1))
+    plot(results, out / "closed_loop.png")
+    print(f"wrote {out / 'closed_loop.json'}, {out / 'closed_loop.png'}")
+    return 0
+
+
+def plot(results, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    for (solver, dtype), style in zip(
+            [(s, d) for s in ("ours", "ours+osqp", "ours+qpax", "numpy+osqp")
+             for d in ("float32", "float64")], ["o-", "o--", "s-", "s--", "^-", "^--", "x", "+"],
+            strict=True):
+        rows = [r for r in results["runs"] if r["solver"] == solver and r["dtype"] == dtype
+                and "error" not in r]
+        if rows:
+            ax[0].loglog([r["batch"] for r in rows], [r["team_steps_per_s"] for r in rows],
+                         style, label=f"{solver} {dtype}")
+    ax[0].set_xlabel("teams in the batch")
+    ax[0].set_ylabel("team-steps / s")
+    ax[0].set_title("hexagon, learned tasks")
+    ax[0].legend(fontsize=7)
+    for M in (4, 8, 16):
+        rows = [r for r in results["scaling"] if r["M"] == M]
+        ax[1].loglog([r["N"] for r in rows], [r["team_steps_per_s"] for r in rows], "o-",
+                     label=f"M = {M} tasks")
+    ax[1].set_xlabel("robots N")
+    ax[1].set_ylabel("team-steps / s (float32)")
+    ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
