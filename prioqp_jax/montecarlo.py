@@ -106,7 +106,7 @@ class MonteCarloSettings:
     mode: str = "realizable"
     value_functions: str = "learned"
     dt: float = 0.1
-    num_steps: int = 120
+    num_steps: int = 60
     chunk: int = 500
     box: float = 2.0
     kappa_range: tuple = (1.0, 100.0)
@@ -175,7 +175,8 @@ def draw_teams(settings: MonteCarloSettings, key: jax.Array) -> TeamDraw:
     """
     N, b = int(settings.teams), float(settings.box)
     k_x, k_c, k_r, k_f, k_g, k_s, k_k, k_l = jax.random.split(key, 8)
-    f64 = jnp.float32 if not jax.config.jax_enable_x64 else jnp.float64
+    # Draw in float64 when available so a seed gives the same teams in either run dtype.
+    f64 = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     x0 = jax.random.uniform(k_x, (N, NUM_ROBOTS * 2), f64, -b, b)
     if settings.mode == "realizable":
         centre = jax.random.uniform(k_c, (N, 1, 2), f64, -b, b)
@@ -427,8 +428,8 @@ def add_subcommands(subparsers) -> None:
     p.add_argument("--value-functions", choices=("learned", "analytic"), default="learned",
                    help="task value functions (default: the shipped learned networks)")
     p.add_argument("--dt", type=_positive_float, default=0.1, help="step in s (default 0.1)")
-    p.add_argument("--steps", type=_positive_int, default=120,
-                   help="number of steps (default 120, i.e. 12 s)")
+    p.add_argument("--steps", type=_positive_int, default=60,
+                   help="number of steps (default 60, i.e. 6 s)")
     p.add_argument("--chunk", type=_positive_int, default=500,
                    help="teams per compiled call (default 500)")
     p.add_argument("--tolerance", type=_unit_interval, default=1e-2,
