@@ -134,7 +134,7 @@ def main():
     spec = jax.sharding.PartitionSpec("x")
     _sharded = jax.jit(jax.shard_map(
         lambda P, q, G, h: solve_qp_batch(P, q, G, h, chunk=args.chunk),
-        mesh=mesh, in_specs=spec, out_specs=spec))
+        mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
     shard = jax.sharding.NamedSharding(mesh, spec)
 
     def presharded(d, B):

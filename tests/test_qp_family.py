@@ -27,7 +27,7 @@ def test_controller_family_10k_vs_daqp():
         for k in totals:
             totals[k] += r[k]
         worst = max(worst, r["max_err"])
-        print((N, M), {k: r[k] for k in totals}, "max rel err %.2e" % r["max_err"])
+        print((N, M), {k: r[k] for k in totals}, f"max rel err {r['max_err']:.2e}")
     print("controller family:", totals, "max rel err", worst)
     # a handful of nearly degenerate problems (tiny l, dependent rows) differ by ~1e-7
     assert totals["disagree"] <= 5e-4 * totals["n"], totals

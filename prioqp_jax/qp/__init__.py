@@ -10,10 +10,9 @@ from __future__ import annotations
 
 from functools import partial
 
-import numpy as np
-
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from prioqp_jax.qp import active_set as _as
 from prioqp_jax.qp.batch import solve_qp_batch

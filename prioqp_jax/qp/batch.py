@@ -102,7 +102,7 @@ def _chunk_solve(P, q, G, h, y0, *, warm, max_iter, tol, eps, refine, polish_ste
     # Materialize the setup: otherwise XLA fuses (recomputes) it into every consumer.
     keys = list(Hs)
     vals = lax.optimization_barrier((tuple(Hs[k_] for k_ in keys), Cq, c, Gt, qt, dt))
-    Hs = dict(zip(keys, vals[0]))
+    Hs = dict(zip(keys, vals[0], strict=True))
     Cq, c, Gt, qt, dt = vals[1:]
 
     def Hf(i, j):
@@ -145,7 +145,7 @@ def _chunk_solve(P, q, G, h, y0, *, warm, max_iter, tol, eps, refine, polish_ste
     else:
         w0 = jnp.zeros((m, C), dtype)
     w0l = [w0[i] for i in range(m)]
-    s0 = [a + ci for a, ci in zip(Hw(w0l), c)] if warm else [c[i] for i in range(m)]
+    s0 = [a + ci for a, ci in zip(Hw(w0l), c, strict=True)] if warm else [c[i] for i in range(m)]
     W0 = [(w0l[i] > 0) | (s0[i] < -tol) for i in range(m)]
     done0 = converged(s0, w0l, [w0l[i] > 0 for i in range(m)]) & jnp.all(
         jnp.stack([(w0l[i] > 0) | ~W0[i] for i in range(m)]), 0)
@@ -169,7 +169,7 @@ def _chunk_solve(P, q, G, h, y0, *, warm, max_iter, tol, eps, refine, polish_ste
         Wn = [Wb[i] & ~block[i] for i in range(m)]
         wn = [jnp.where(Wn[i], jnp.maximum(wl[i] + t * dw[i], 0.0), 0.0) for i in range(m)]
         wn = list(lax.optimization_barrier(tuple(wn)))
-        s = list(lax.optimization_barrier(tuple(a + ci for a, ci in zip(Hw(wn), c))))
+        s = list(lax.optimization_barrier(tuple(a + ci for a, ci in zip(Hw(wn), c, strict=True))))
         Wn = [jnp.where(full, Wn[i] | (s[i] < -tol), Wn[i]) for i in range(m)]
         dn = full & converged(s, wn, Wn)
         inf_ = ~dn & farkas(wn, s)

@@ -23,8 +23,6 @@ active-set change (weakly active constraints) they are one of the one-sided deri
 
 from __future__ import annotations
 
-from functools import partial
-
 import jax
 import jax.numpy as jnp
 
@@ -116,4 +114,4 @@ def differentiable(forward, *, eps, act_tol=0.0):
     return solve
 
 
-__all__ = ["kkt_vjp", "differentiable", "partial"]
+__all__ = ["kkt_vjp", "differentiable"]

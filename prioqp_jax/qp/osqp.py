@@ -31,7 +31,8 @@ def solve_osqp(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol):
     hs = jnp.where(good, h, 1.0) if m > 0 else jnp.ones((1,), dtype)
     # jaxopt's own implicit differentiation is not used: solve_qp wraps every method in the
     # same KKT VJP (prioqp_jax.qp.diff).
-    solver = OSQP(tol=tol, maxiter=max_iter, check_primal_dual_infeasability=False)  # false positives at tight tol
+    # jaxopt's infeasibility check gives false positives at tight tolerances: off.
+    solver = OSQP(tol=tol, maxiter=max_iter, check_primal_dual_infeasability=False)
     params_eq = (jnp.where(good, A, 0.0), jnp.where(good, b, 0.0)) if p > 0 else None
     # Warm start is not forwarded: jaxopt's OSQP warm start needs its internal box-form
     # iterates, which a QPSolution does not carry; ADMM from a cold start is robust.
