@@ -174,10 +174,25 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/benchmarks")
     ap.add_argument("--quick", action="store_true", help="small batches, few steps")
     ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--batches", type=str, default=None, help="comma list, e.g. 1,64,1024")
+    ap.add_argument("--solvers", type=str, default="ours,ours+osqp,ours+qpax,numpy+osqp")
+    ap.add_argument("--dtypes", type=str, default="float32,float64")
+    ap.add_argument("--scaling-n", type=str, default=None, help="comma list of robot counts")
+    ap.add_argument("--scaling-m", type=str, default=None, help="comma list of task counts")
     args = ap.parse_args(argv)
     quick = args.quick
     steps = args.steps or (10 if quick else 50)
     batches = [1, 64, 1024] if quick else [1, 16, 256, 4096, 65536]
+    if args.batches:
+        batches = [int(v) for v in args.batches.split(",")]
+    solvers = args.solvers.split(",")
+    dtypes = args.dtypes.split(",")
+    ns = (6, 24, 96) if quick else (6, 12, 24, 48, 96)
+    ms = (4, 16) if quick else (4, 8, 16)
+    if args.scaling_n is not None:
+        ns = tuple(int(v) for v in args.scaling_n.split(",") if v)
+    if args.scaling_m is not None:
+        ms = tuple(int(v) for v in args.scaling_m.split(",") if v)
     peer_batches = [1, 64] if quick else [1, 256]
     reps = 2 if quick else 3
     key = jax.random.PRNGKey(0)
@@ -193,7 +208,7 @@ def main(argv=None) -> int:
     scen, ctrl = hexagon_batch(4, jnp.float64, key)
     ref, bad = rollout_fn(ctrl, steps, "ours")(scen)
     assert int(bad) == 0, "our pipeline reported failed steps"
-    for peer in ("ours+osqp", "ours+qpax"):
+    for peer in [p for p in ("ours+osqp", "ours+qpax") if p in solvers]:
         x, pbad = rollout_fn(ctrl, steps, peer)(scen)
         diff = float(jnp.max(jnp.abs(x - ref)))
         results["agreement"][peer] = {"max_abs_state_diff": diff, "failed_steps": int(pbad),
@@ -217,12 +232,16 @@ def main(argv=None) -> int:
                "gflops": None if flops is None else flops / run_s / 1e9}
         results["runs"].append(row)
         print(f"{solver:11s} {dtype:8s} B={B:6d}  compile {compile_s:6.1f} s  "
-              f"{row['team_steps_per_s']:12.0f} team-steps/s  failed {failed}", flush=True)
+              f"{row['team_steps_per_s']:12.0f} team-steps/s  failed {failed}"
+              + ("" if row["gflops"] is None else
+                 f"  {row['gflops']:.2f} GFLOP/s ({row['flops_per_team_step']:.0f} "
+                 f"FLOP/team-step, XLA cost analysis)"), flush=True)
 
-    for dname, dtype in (("float32", jnp.float32), ("float64", jnp.float64)):
+    for dname, dtype in [d for d in (("float32", jnp.float32), ("float64", jnp.float64))
+                         if d[0] in dtypes]:
         for B in batches:
             scen, ctrl = hexagon_batch(B, dtype, key)
-            for solver in ("ours", "ours+osqp", "ours+qpax"):
+            for solver in [v for v in ("ours", "ours+osqp", "ours+qpax") if v in solvers]:
                 if solver != "ours" and B not in peer_batches:
                     continue
                 try:
@@ -234,13 +253,14 @@ def main(argv=None) -> int:
                     print(f"{solver:11s} {dname:8s} B={B:6d}  FAILED: {msg}", flush=True)
                     continue
                 record(solver, dname, B, c, r, fl, int(bad))
-        scen, ctrl = hexagon_batch(1, dtype, key)
-        _, wall = numpy_osqp_loop(jax.tree_util.tree_map(lambda a: a[0], scen), ctrl, steps)
-        record("numpy+osqp", dname, 1, 0.0, wall, None, 0)
+        if "numpy+osqp" in solvers:
+            scen, ctrl = hexagon_batch(1, dtype, key)
+            _, wall = numpy_osqp_loop(jax.tree_util.tree_map(lambda a: a[0], scen), ctrl, steps)
+            record("numpy+osqp", dname, 1, 0.0, wall, None, 0)
 
     Bs = 64 if quick else 1024
-    for N in ((6, 24, 96) if quick else (6, 12, 24, 48, 96)):
-        for M in ((4, 16) if quick else (4, 8, 16)):
+    for N in ns:
+        for M in ms:
             scen, ctrl = scaling_batch(N, M, Bs, jnp.float32, key)
             (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, "ours"), scen, reps)
             row = {"N": N, "M": M, "batch": Bs, "compile_s": c, "team_steps_per_s":
@@ -258,17 +278,23 @@ def main(argv=None) -> int:
     ratios = {}
     for dname in ("float32", "float64"):
         ours = best("ours", dname)
+        if ours is None:
+            continue
         for peer in ("ours+osqp", "ours+qpax", "numpy+osqp"):
             p = best(peer, dname)
             if p is None:
                 continue
             # Ratios at the same batch for the JAX peers, best-vs-loop for the numpy loop.
             same = [r for r in results["runs"] if r["solver"] == "ours" and r["dtype"] == dname
-                    and r["batch"] == p["batch"]]
+                    and r["batch"] == p["batch"] and "error" not in r]
+            if not same:
+                continue
             ratios[f"{dname} ours/{peer} (batch {p['batch']})"] = (
                 same[0]["team_steps_per_s"] / p["team_steps_per_s"])
-        ratios[f"{dname} ours best (batch {ours['batch']}) / numpy+osqp"] = (
-            ours["team_steps_per_s"] / best("numpy+osqp", dname)["team_steps_per_s"])
+        loop = best("numpy+osqp", dname)
+        if loop is not None:
+            ratios[f"{dname} ours best (batch {ours['batch']}) / numpy+osqp"] = (
+                ours["team_steps_per_s"] / loop["team_steps_per_s"])
     results["ratios"] = ratios
     for k, v in ratios.items():
         print(f"ratio {k}: {v:.1f}x")
