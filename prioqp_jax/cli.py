@@ -14,6 +14,9 @@ import json
 import sys
 from pathlib import Path
 
+from prioqp_jax.argtypes import positive_float as _positive_float
+from prioqp_jax.argtypes import positive_int as _positive_int
+from prioqp_jax.argtypes import unit_interval as _unit_interval
 
 #: Modules that add their own subcommands: each defines add_subcommands(subparsers), and
 #: each subcommand sets `func(args) -> int` (raising ValueError on bad input).
@@ -25,33 +28,6 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message):
         self.exit(2, f"prioqp: error: {message}\n")
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0 or v != v or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
-    return v
-
-
-def _unit_interval(text: str) -> float:
-    v = _positive_float(text)
-    if not v < 1:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
 
 
 def _write_json(path: Path, data: dict) -> None:

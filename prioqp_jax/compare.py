@@ -259,7 +259,9 @@ def _cmd_compare(args) -> int:
 
 def add_subcommands(subparsers) -> None:
     """Register `prioqp compare` (called by `prioqp_jax.cli`)."""
-    from prioqp_jax.cli import _positive_float, _positive_int, _unit_interval
+    from prioqp_jax.argtypes import positive_float as _positive_float
+    from prioqp_jax.argtypes import positive_int as _positive_int
+    from prioqp_jax.argtypes import unit_interval as _unit_interval
 
     p = subparsers.add_parser(
         "compare",

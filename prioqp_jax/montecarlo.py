@@ -408,7 +408,9 @@ def _cmd_montecarlo(args) -> int:
 
 def add_subcommands(subparsers) -> None:
     """Register `prioqp montecarlo` on the CLI's subparsers."""
-    from prioqp_jax.cli import _positive_float, _positive_int, _unit_interval
+    from prioqp_jax.argtypes import positive_float as _positive_float
+    from prioqp_jax.argtypes import positive_int as _positive_int
+    from prioqp_jax.argtypes import unit_interval as _unit_interval
 
     p = subparsers.add_parser(
         "montecarlo",

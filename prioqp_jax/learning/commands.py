@@ -6,31 +6,12 @@ arguments; cli.main turns that into ``prioqp: error: ...`` and exit status 2.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
+from prioqp_jax.argtypes import nonneg_int as _nonneg_int
+from prioqp_jax.argtypes import positive_int as _positive_int
 from prioqp_jax.learning.problems import TASK_NAMES
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return v
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return v
 
 
 def _out_dir(path: str) -> Path:
