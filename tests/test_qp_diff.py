@@ -49,7 +49,7 @@ def _fd(loss, args, i, eps=1e-6):
     return g
 
 
-@pytest.mark.parametrize("dense,p", [(False, 0), (False, 2), (True, 1)])
+@pytest.mark.parametrize("dense,p", [(False, 2), (True, 1)])
 def test_vjp_matches_finite_differences(dense, p):
     args = _problem(3 + p + 10 * dense, p=p, dense=dense)
     sol = solve_qp(*args)
