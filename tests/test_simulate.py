@@ -74,6 +74,7 @@ def test_scan_matches_a_python_loop_and_records_frames():
 def test_vmap_over_teams_matches_single_rollouts_and_does_not_recompile():
     scs = [scenario(seed=s, kappa=k) for s, k in [(1, 1.0), (2, 10.0), (3, 100.0)]]
     batch = simulate_batch(stack_scenarios(scs), CONFIG)
+    compiled = _simulate_batch_jit._cache_size()  # other tests may have compiled others
     assert batch.x.shape == (3, 4, 12)
     for b, sc in enumerate(scs):
         single = simulate(sc, CONFIG)
@@ -81,7 +82,7 @@ def test_vmap_over_teams_matches_single_rollouts_and_does_not_recompile():
     swapped = [(0.0, [[0], [1, 2, 3]]), (0.02, [[2], [0, 1, 3]]), (0.07, [[1, 2, 3], [0]])]
     other = [scenario(seed=s, stacks=swapped) for s in (4, 5, 6)]
     simulate_batch(stack_scenarios(other), CONFIG)
-    assert _simulate_batch_jit._cache_size() == 1
+    assert _simulate_batch_jit._cache_size() == compiled
 
 
 def test_switching_the_stack_or_moving_a_goal_does_not_recompile():
