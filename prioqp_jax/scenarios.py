@@ -44,7 +44,12 @@ from prioqp_jax.tasks import (
 )
 
 NUM_ROBOTS = 6
-TASK_NAMES = ("T1 formation", "T2 robot 1 to goal 1", "T3 robot 2 to goal 2", "T4 robot 3 to goal 3")
+TASK_NAMES = (
+    "T1 formation",
+    "T2 robot 1 to goal 1",
+    "T3 robot 2 to goal 2",
+    "T4 robot 3 to goal 3",
+)
 
 #: Initial robot positions (6, 2): a scattered team, not in formation.
 HEXAGON_X0 = np.array(
@@ -206,6 +211,12 @@ def hexagon_initial_state(settings: HexagonSettings = HexagonSettings(), x0=HEXA
     return x0
 
 
+def _as_float(a, dtype):
+    """Cast floating leaves (goals, W, network weights) to the run's dtype; keep the rest."""
+    a = jnp.asarray(a)
+    return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+
 def hexagon_problem(
     settings: HexagonSettings = HexagonSettings(), x0=HEXAGON_X0, goals=HEXAGON_GOALS
 ) -> tuple[Scenario, SimConfig]:
@@ -215,10 +226,7 @@ def hexagon_problem(
     tasks = hexagon_tasks(goals, settings.value_functions)
     if settings.robot == "unicycle":
         tasks = tuple(on_positions(t, 2 * NUM_ROBOTS) for t in tasks)
-    tasks = jax.tree_util.tree_map(
-        lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
-        tasks,
-    )
+    tasks = jax.tree_util.tree_map(lambda a: _as_float(a, dtype), tasks)
     scenario = Scenario(
         x0=jnp.asarray(hexagon_initial_state(settings, x0), dtype),
         tasks=tasks,
