@@ -142,10 +142,11 @@ def main(argv=None) -> int:
 
     import jax
 
-    # Entry points may set global config; the library never does.
-    jax.config.update("jax_enable_x64", True)
+    # The experiments run in float64. A scoped switch, not global config: importing or
+    # calling main() leaves the caller's JAX settings as they were.
     try:
-        return int(args.func(args) or 0)
+        with jax.enable_x64(True):
+            return int(args.func(args) or 0)
     except ValueError as e:
         print(f"prioqp: error: {e}", file=sys.stderr)
         return 2
