@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import quadprog
+from hand_reference import formation_energy_and_gradient
 
 from prioqp_jax.controller import ControllerConfig, build_qp, prioritized_control, task_rows
 from prioqp_jax.dynamics import double_integrator, single_integrator_team
@@ -21,17 +22,9 @@ def hexagon_tasks():
 
 def hand_gradients(x):
     """dJ/dx of [E, ||x_1 - g_1||^2, ||x_2 - g_2||^2, ||x_3 - g_3||^2] written out by hand."""
-    W = hexagon_weights()
     p = x.reshape(6, 2)
-    gE = np.zeros((6, 2))
-    E = 0.0
-    for i in range(6):
-        for j in range(6):
-            if W[i, j] > 0:
-                d2 = np.sum((p[i] - p[j]) ** 2)
-                E += (d2 - W[i, j] ** 2) ** 2
-                gE[i] += 8 * (d2 - W[i, j] ** 2) * (p[i] - p[j])
-    grads, values = [gE.reshape(-1)], [E]
+    E, gE = formation_energy_and_gradient(x, hexagon_weights())
+    grads, values = [gE], [E]
     for j in range(3):
         g = np.zeros(12)
         g[2 * j : 2 * j + 2] = 2 * (p[j] - GOALS[j])

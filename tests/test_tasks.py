@@ -2,6 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hand_reference import formation_energy_and_gradient
 
 from prioqp_jax.tasks import (
     formation_energy,
@@ -30,16 +31,7 @@ def test_formation_energy_gradient_matches_hand_derivation():
     rng = np.random.default_rng(0)
     W = hexagon_weights()
     x = rng.normal(size=12)
-    p = x.reshape(6, 2)
-    # E counts each edge from both ends: dE/dx_i = sum_{j in N_i} 8 (d_ij^2 - W_ij^2)(x_i - x_j)
-    grad = np.zeros((6, 2))
-    E = 0.0
-    for i in range(6):
-        for j in range(6):
-            if W[i, j] > 0:
-                d2 = np.sum((p[i] - p[j]) ** 2)
-                E += (d2 - W[i, j] ** 2) ** 2
-                grad[i] += 8 * (d2 - W[i, j] ** 2) * (p[i] - p[j])
+    E, grad = formation_energy_and_gradient(x, W)
     task = formation_task(W)
     np.testing.assert_allclose(task.value(jnp.asarray(x)), E, rtol=1e-12)
     np.testing.assert_allclose(jax.grad(task.value)(jnp.asarray(x)), grad.reshape(-1), rtol=1e-10)
