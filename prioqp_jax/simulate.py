@@ -24,7 +24,7 @@ from flax import struct
 
 from prioqp_jax.controller import ControllerConfig, prioritized_control
 from prioqp_jax.priority import PrioritySchedule
-from prioqp_jax.qp import QPStatus
+from prioqp_jax.qp import QPStatus, cold_start
 
 Array = jnp.ndarray
 
@@ -181,7 +181,10 @@ def simulate(scenario: Scenario, config: SimConfig) -> Trajectory:
 def _simulate(scenario: Scenario, config: SimConfig) -> Trajectory:
     x0 = scenario.x0
     zero = jnp.zeros((), x0.dtype)
-    qp0 = _control(config, scenario, x0, zero).qp  # a cold solve: the first warm start
+    # The first warm start is an all-zero solution (exactly a cold start), shaped like the
+    # controller's QP without solving it: no extra QP at t = 0 in the compiled rollout.
+    shape = jax.eval_shape(lambda: _control(config, scenario, x0, zero).qp)
+    qp0 = cold_start(shape.z.shape[0], shape.y_ineq.shape[0], shape.y_eq.shape[0], x0.dtype)
     step = partial(_step, config, scenario)
     E = config.record_every
 
