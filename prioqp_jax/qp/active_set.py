@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from prioqp_jax.qp import pivot as _pivot
 from prioqp_jax.qp.solution import QPSolution, QPStatus
 
 # Proximal regularization (relative to the unit-diagonal dual Hessian) and refinement steps.
@@ -204,12 +205,14 @@ def _farkas(w, s, c, Cq, is_eq, tol):
     return big & (dtw < 0) & (-dtw > 1e8 * ctw)
 
 
-def dual_active_set(H, c, Cq, is_eq, w0, W0, *, eps, tol, max_iter):
+def dual_active_set(H, c, Cq, is_eq, w0, W0, *, eps, tol, max_iter, skip=False):
     """Run the proximal dual active-set loop. Returns ``(w, iterations, converged, infeasible)``.
 
     Args:
         H: ``(k, k)`` PSD dual Hessian.  c: ``(k,)``.  Cq: ``(k,)`` (infeasibility test).
         is_eq: ``(k,)`` bool, free (equality) multipliers.  w0: ``(k,)`` start, ``W0`` bool.
+        skip: bool, the problem is already solved (no iteration; under ``vmap`` the loop
+            only runs while some lane is not skipped).
     """
     k = H.shape[0]
     idx = jnp.arange(k)
@@ -251,11 +254,24 @@ def dual_active_set(H, c, Cq, is_eq, w0, W0, *, eps, tol, max_iter):
         return (~st.done) & (~st.infeasible) & (st.it < max_iter)
 
     s0 = H @ w0 + c
-    done0 = _converged(s0, w0, W0, is_eq, tol) & jnp.all(~W0 | is_eq | (w0 > 0))
+    done0 = skip | (_converged(s0, w0, W0, is_eq, tol) & jnp.all(~W0 | is_eq | (w0 > 0)))
     W0 = W0 | (~is_eq & (s0 < -tol))
     st = _LoopState(w0, W0, jnp.zeros((), jnp.int32), done0, jnp.zeros((), bool))
     st = lax.while_loop(cond, body, st)
     return st.w, st.it, st.done, st.infeasible
+
+
+def _run_if(pred, fn, default):
+    """``fn()`` if ``pred`` else ``default``, as a while loop of at most one trip.
+
+    Unlike ``lax.cond`` (which ``vmap`` turns into running both branches for every lane),
+    a batched while loop runs its body only if some lane needs it, and keeps ``default`` on
+    the others: the safeguarded path costs nothing on batches the fast path solved.
+    """
+    def body(carry):
+        return jnp.zeros_like(carry[0]), fn()
+
+    return lax.while_loop(lambda carry: carry[0], body, (pred, default))[1]
 
 
 def polish(sq: ScaledQP, w, eps, steps=3):
@@ -305,7 +321,20 @@ def kkt_residual(P, q, G, h, A, b, z, y, nu):
 
 
 def solve_active_set(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, eps):
+    """Single-instance solve (fast path, then the safeguarded loop where needed); arguments
+    already validated. See :func:`solve_active_set_staged` for the arguments."""
+    return solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, max_iter=max_iter,
+                                   tol=tol, eps=eps, fallback=True)[0]
+
+
+def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, eps,
+                            fallback):
     """Single-instance proximal dual active-set solve; arguments already validated.
+
+    With ``fallback=False`` only the fast path (principal pivoting + tableau polish) runs;
+    the second output then flags problems it could not certify, which the caller must
+    solve again with ``fallback=True`` (the batch path does this on the few flagged lanes
+    only). With ``fallback=True`` the second output is all False.
 
     Args:
         P: ``(n,)`` or ``(n, n)``.  q: ``(n,)``.  G: ``(m, n)``.  h: ``(m,)``.
@@ -347,6 +376,7 @@ def solve_active_set(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, e
         conv = jnp.ones((), bool)
         infeas = jnp.zeros((), bool)
         perr = jnp.zeros((), dtype)
+        redo = jnp.zeros((), bool)
         sq = None
     else:
         sq = _scale(Pf, q_s, C, d, is_eq)
@@ -356,10 +386,27 @@ def solve_active_set(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, e
         w0 = jnp.where(is_eq, w0, jnp.maximum(w0, 0.0))
         w0 = jnp.where(warm & good, w0, 0.0)
         W0 = is_eq | (w0 > 0)
-        w, it, conv, infeas = dual_active_set(
-            sq.H, sq.c, sq.Cq, is_eq, w0, W0, eps=eps, tol=tol, max_iter=max_iter
-        )
-        zt, w, perr = polish(sq, w, eps)
+        # Fast path: principal pivoting with rank-one tableau updates, then one refinement
+        # step with the tableau's face inverse. Problems it certifies (almost all) skip the
+        # safeguarded loop below; the others restart it from the pivoting result.
+        pr = _pivot.principal_pivoting(sq.H, sq.c, is_eq, W0, eps=eps, tol=tol,
+                                       max_pivots=max_iter)
+        zt_f, w_f, err_f = _pivot.tableau_polish(sq.C, sq.qt, sq.c - sq.Cq, is_eq, pr)
+        # Certified with a margin (the safeguarded path reports SOLVED up to 50 tol): the
+        # fast path's tableau accumulates rounding, so borderline points get refined below.
+        fast = pr.done & (err_f <= 5 * tol) & jnp.all(jnp.isfinite(zt_f))
+        w_f = jnp.where(jnp.isfinite(w_f), w_f, 0.0)
+        if fallback:
+            w, it, conv, infeas = dual_active_set(
+                sq.H, sq.c, sq.Cq, is_eq, w_f, is_eq | (w_f > 0), eps=eps, tol=tol,
+                max_iter=max_iter - pr.iterations, skip=fast)
+            zt, w, perr = _run_if(~fast, lambda: polish(sq, w, eps), (zt_f, w_f, err_f))
+            it = it + pr.iterations
+            redo = jnp.zeros((), bool)
+        else:
+            zt, w, perr, it, conv = zt_f, w_f, err_f, pr.iterations, fast
+            infeas = jnp.zeros((), bool)
+            redo = good & ~fast
         zt = zt * sq.sigma
 
     if P.ndim == 1:
@@ -389,4 +436,4 @@ def solve_active_set(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, e
     res = kkt_residual(P_safe, q_s, jnp.where(good, G, 0.0), jnp.where(good, h, 1.0),
                        jnp.where(good, A, 0.0), jnp.where(good, b, 0.0), z, y_ineq, y_eq)
     return QPSolution(z=z, y_ineq=y_ineq, y_eq=y_eq, status=status,
-                      iterations=it.astype(jnp.int32), kkt_residual=res)
+                      iterations=it.astype(jnp.int32), kkt_residual=res), redo

@@ -23,6 +23,8 @@ active-set change (weakly active constraints) they are one of the one-sided deri
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 
@@ -87,11 +89,16 @@ def kkt_vjp(P, q, G, h, A, b, sol: QPSolution, gz, gy_ineq, gy_eq, *, eps, refin
     return P_bar, q_bar, C_bar[p:], d_bar[p:], C_bar[:p], d_bar[:p]
 
 
-def differentiable(forward, *, eps, act_tol=0.0):
+def differentiable(forward, *, eps, act_tol=0.0, batched=False):
     """Wrap ``forward(P, q, G, h, A, b, y0_ineq, y0_eq) -> QPSolution`` with the KKT VJP.
 
     The warm-start multipliers get zero cotangents (the solution does not depend on them).
+    ``batched=True``: ``forward`` maps a leading batch axis of every argument (the
+    backward pass is then the vmapped single-problem VJP).
     """
+    vjp = partial(kkt_vjp, eps=eps, act_tol=act_tol)
+    if batched:
+        vjp = jax.vmap(vjp)
 
     @jax.custom_vjp
     def solve(P, q, G, h, A, b, y0_ineq, y0_eq):
@@ -103,11 +110,11 @@ def differentiable(forward, *, eps, act_tol=0.0):
 
     def bwd(res, ct):
         P, q, G, h, A, b, sol, y0_ineq, y0_eq = res
-        grads = kkt_vjp(P, q, G, h, A, b, sol, ct.z, ct.y_ineq, ct.y_eq, eps=eps,
-                        act_tol=act_tol)
+        grads = vjp(P, q, G, h, A, b, sol, ct.z, ct.y_ineq, ct.y_eq)
         # A failed solve has no meaningful derivative: return zeros rather than garbage.
         ok = sol.status == 0
-        grads = tuple(jnp.where(ok, g, 0.0) for g in grads)
+        grads = tuple(jnp.where(ok.reshape(ok.shape + (1,) * (g.ndim - ok.ndim)), g, 0.0)
+                      for g in grads)
         return grads + (jnp.zeros_like(y0_ineq), jnp.zeros_like(y0_eq))
 
     solve.defvjp(fwd, bwd)

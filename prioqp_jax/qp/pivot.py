@@ -1,0 +1,187 @@
+"""Principal pivoting on the regularized dual: the fast path of the active-set solver.
+
+The scaled dual of :mod:`prioqp_jax.qp.active_set` is the bound-constrained QP
+``min_w 1/2 w'Hw + c'w`` (``w_i >= 0`` for inequality rows, free for equalities), i.e. the
+linear complementarity problem (LCP)
+
+    s = M w + c,    w >= 0,  s >= 0,  w's = 0,        M = H + eps I   (positive definite).
+
+A *principal pivot* on index ``k`` exchanges the roles of ``w_k`` and ``s_k`` in the linear
+system ``s = M w + c`` (Gauss-Jordan on the diagonal entry ``M_kk``). After pivoting on a set
+``a`` the system reads ``[w_a; s_b] = T [s_a; w_b] + v``: the *basic* variables equal ``v``
+when the others are zero, so the basis ``a`` solves the LCP when ``v >= 0``. Each iteration
+pivots on the most negative entry of ``v`` (a multiplier that must leave the face or a
+violated constraint that must enter it). For positive definite ``M`` every principal pivot is
+well defined (``T_kk >= min(eps, 1/|M|) > 0``), and the iteration is a finite
+active-set method whose steps are rank-one updates of the ``k x k`` tableau ``T``:
+
+    T' = T~ - u rho',   u = T[:, k] + e_k,   rho_j = T_kj / T_kk (j != k),  rho_k = -1 / T_kk,
+
+with ``T~`` equal to ``T`` whose column ``k`` is replaced by ``-e_k``. ``T`` is a principal
+pivot transform of a symmetric matrix, so its row ``k`` is its column ``k`` up to signs
+(``T_kj = T_jk`` when ``j`` and ``k`` are on the same side of the basis, ``-T_jk`` otherwise):
+one column extraction per step. Compared with re-factorizing the face matrix at every
+active-set change (what :func:`prioqp_jax.qp.active_set.dual_active_set` does), a step is
+``O(k^2)`` elementwise work with no sequential dependency, which is what makes the method
+fast under ``vmap`` on a CPU.
+
+The block ``T_aa = (H_aa + eps I)^{-1}`` of the final tableau is the regularized inverse of
+the face matrix, used by :func:`tableau_polish` to remove the regularization error.
+
+Warm start: the indices of a previous active set (and every equality row) are pivoted into
+the basis first, whatever the sign of ``v``; the usual rule then repairs any mistake. When
+the previous active set is still optimal, no further pivot is needed.
+
+The kernel is single-instance (``H (k, k)``); batch it with ``jax.vmap``. Lanes that do not
+finish (cycling is possible in floating point, iteration cap) or meet a pivot that roundoff
+made non-positive report ``done = False``; the caller then falls back to the safeguarded
+method.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+__all__ = ["PivotResult", "principal_pivoting", "tableau_polish"]
+
+
+class PivotResult(NamedTuple):
+    """Outcome of :func:`principal_pivoting` for one problem with ``k`` dual variables.
+
+    Attributes:
+        w: ``(k,)`` dual solution of the regularized LCP (inequality part ``>= 0``).
+        basis: ``(k,)`` bool, the final basis ``a`` (the face of free multipliers).
+        T: ``(k, k)`` final tableau; ``T[a][:, a] = (H_aa + eps I)^{-1}``.
+        iterations: ``int32`` pivots chosen by the rule (active-set changes; the pivots
+            that factor a warm-start face are not counted).
+        done: bool, a complementary basis was found with healthy pivots.
+    """
+
+    w: jax.Array
+    basis: jax.Array
+    T: jax.Array
+    iterations: jax.Array
+    done: jax.Array
+
+
+class _State(NamedTuple):
+    T: jax.Array
+    v: jax.Array
+    basis: jax.Array
+    tried: jax.Array  # forced (warm-start / equality) pivots already made
+    it: jax.Array  # pivots chosen by the rule (active-set changes)
+    total: jax.Array  # all pivots, forced ones included
+    broken: jax.Array
+
+
+def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
+    """Solve the regularized dual LCP by principal pivoting (see module docstring).
+
+    Args:
+        H: ``(k, k)`` symmetric PSD dual Hessian (unit diagonal for nonzero rows).
+        c: ``(k,)`` dual linear term.
+        is_eq: ``(k,)`` bool, free multipliers (equality rows).
+        W0: ``(k,)`` bool, warm-start face (pivoted in first).
+        eps: proximal regularization, ``M = H + eps I``. tol: a basic variable below
+            ``-tol`` is infeasible. max_pivots: static cap on rule pivots (forced pivots
+            come on top, at most ``k``).
+    """
+    k = H.shape[0]
+    dtype = c.dtype
+    iota = jnp.arange(k)
+    T0 = H + eps * jnp.eye(k, dtype=dtype)
+    forced = is_eq | W0
+    tiny = 0.1 * eps
+
+    def select(st: _State):
+        rem = forced & ~st.tried
+        any_rem = jnp.any(rem)
+        # A basic free multiplier never leaves the basis; its value has no sign constraint.
+        cand = jnp.where(is_eq & st.basis, jnp.inf, st.v)
+        kn = jnp.argmin(cand)
+        kk = jnp.where(any_rem, jnp.argmax(rem), kn)
+        act = any_rem | (jnp.min(cand) < -tol)
+        return kk, act, any_rem
+
+    def cond(st: _State):
+        _, act, by_force = select(st)
+        return act & ~st.broken & (by_force | (st.it < max_pivots)) & (st.total < max_pivots + k)
+
+    def body(st: _State) -> _State:
+        kk, _, by_force = select(st)
+        eb = iota == kk
+        e = eb.astype(dtype)
+        # one-hot contractions instead of dynamic indexing: elementwise under vmap
+        col = jnp.sum(st.T * e[None, :], axis=1)
+        piv = jnp.sum(col * e)
+        vk = jnp.sum(st.v * e)
+        in_k = jnp.any(st.basis & eb)
+        sgn = jnp.where(st.basis == in_k, 1.0, -1.0).astype(dtype)
+        ok = jnp.isfinite(piv) & (piv > tiny)
+        ip = 1.0 / jnp.where(ok, piv, 1.0)
+        u = col + e
+        rho = jnp.where(eb, -ip, sgn * col * ip)
+        T = jnp.where(eb[None, :], -e[:, None], st.T) - u[:, None] * rho[None, :]
+        v = jnp.where(eb, -vk * ip, st.v - col * (vk * ip))
+        return _State(T=T, v=v, basis=st.basis ^ eb, tried=st.tried | (eb & forced),
+                      it=st.it + (~by_force).astype(jnp.int32), total=st.total + 1,
+                      broken=~ok)
+
+    st0 = _State(T=T0, v=c, basis=jnp.zeros((k,), bool), tried=jnp.zeros((k,), bool),
+                 it=jnp.zeros((), jnp.int32), total=jnp.zeros((), jnp.int32),
+                 broken=jnp.zeros((), bool))
+    st = lax.while_loop(cond, body, st0)
+    _, act, _ = select(st)
+    done = ~act & ~st.broken & jnp.all(jnp.isfinite(st.v))
+    w = jnp.where(st.basis, st.v, 0.0)
+    w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
+    return PivotResult(w=w, basis=st.basis, T=st.T, iterations=st.it, done=done)
+
+
+def tableau_polish(C, qt, dt, is_eq, pr: PivotResult, steps: int = 1):
+    """Primal refinement on the final face with the tableau's regularized face inverse.
+
+    With ``a`` the basis and ``R = T_aa = (H_aa + eps I)^{-1}``, each step recomputes the
+    slack from ``z~`` itself, ``s = d~ - C~ z~``, and corrects ``w_a <- w_a - R s_a``,
+    ``z~ <- -(q~ + C~'w)``: iterative refinement towards the unregularized face solution,
+    at the accuracy of the rows themselves rather than of the Gram matrix ``H``.
+
+    Args:
+        C: ``(k, n)`` scaled rows. qt: ``(n,)``. dt: ``(k,)`` scaled right-hand sides.
+        is_eq: ``(k,)`` bool. pr: the pivoting result. steps: refinement steps (static).
+
+    Returns:
+        ``(z~, w, err)``: scaled primal point, multipliers, and the scaled KKT error
+        ``max(primal infeasibility, |s_i| on positive multipliers, negative multipliers)``.
+    """
+    af = pr.basis.astype(C.dtype)
+    R = pr.T * af[:, None] * af[None, :]
+
+    def kkt_error(zt, w):
+        s = dt - C @ zt
+        err = jnp.max(jnp.where(is_eq, jnp.abs(s), jnp.maximum(-s, 0.0)), initial=0.0)
+        err = jnp.maximum(err, jnp.max(jnp.where(~is_eq & (w > 0), jnp.abs(s), 0.0),
+                                       initial=0.0))
+        return jnp.maximum(err, jnp.max(jnp.where(is_eq, 0.0, -w), initial=0.0)), s
+
+    w = pr.w
+    zt = -(qt + C.T @ w)
+    err, s = kkt_error(zt, w)
+    for _ in range(steps):
+        dw = -(R @ (s * af))
+        zt_n = zt - C.T @ dw
+        w_n = w + dw
+        err_n, s_n = kkt_error(zt_n, w_n)
+        # On a singular face (dependent active rows) R has entries ~1/eps and amplifies
+        # rounding in s: keep the better of the two points.
+        better = err_n < err
+        zt = jnp.where(better, zt_n, zt)
+        w = jnp.where(better, w_n, w)
+        s = jnp.where(better, s_n, s)
+        err = jnp.minimum(err, err_n)
+    w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
+    return zt, w, err
