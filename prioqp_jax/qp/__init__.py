@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from prioqp_jax.qp import active_set as _as
-from prioqp_jax.qp.batch import solve_qp_batch
+from prioqp_jax.qp.batch import _batched_forward, solve_qp_batch
 from prioqp_jax.qp.diff import differentiable as _differentiable
 from prioqp_jax.qp.solution import QPSolution, QPStatus, cold_start
 
@@ -162,9 +162,20 @@ def _solve(P, q, G, h, A, b, y0_ineq, y0_eq, *, method, warm, max_iter, tol):
     # jitted so that eager calls run as one compiled program (inlined under an outer jit).
     eps = _as.default_eps(q.dtype)
     if method == "active_set":
+        @jax.custom_batching.custom_vmap
         def forward(P, q, G, h, A, b, yi, ye):
             return _as.solve_active_set(P, q, G, h, A, b, yi, ye, warm,
                                         max_iter=max_iter, tol=tol, eps=eps)
+
+        @forward.def_vmap
+        def _forward_batched(axis_size, in_batched, *args):
+            # Under vmap: the fast path on every lane, then the safeguarded path on the
+            # lanes it could not certify only (gathered), instead of on the whole batch.
+            args = [x if bat else jnp.broadcast_to(x, (axis_size,) + x.shape)
+                    for x, bat in zip(args, in_batched, strict=True)]
+            sol = _batched_forward(*args, warm=warm, max_iter=max_iter, tol=tol, eps=eps,
+                                   chunk=axis_size)
+            return sol, jax.tree_util.tree_map(lambda _: True, sol)
 
         fn = _differentiable(forward, eps=eps, act_tol=0.0)
     else:

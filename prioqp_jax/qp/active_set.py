@@ -54,6 +54,10 @@ from prioqp_jax.qp.solution import QPSolution, QPStatus
 _EPS = {jnp.dtype("float64"): 1e-12, jnp.dtype("float32"): 1e-5}
 _TOL = {jnp.dtype("float64"): 1e-13, jnp.dtype("float32"): 2e-6}
 _REFINE = 3
+# Primal refinement steps after the safeguarded loop. It only runs on the rare problems the
+# fast path could not certify, typically faces with nearly dependent rows where each step
+# gains a constant factor only (measured: 3 steps left 1e-8 errors on l ~ 1e-6 stacks).
+_POLISH_STEPS = 10
 
 
 def default_tol(dtype) -> float:
@@ -389,18 +393,20 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
         # Fast path: principal pivoting with rank-one tableau updates, then one refinement
         # step with the tableau's face inverse. Problems it certifies (almost all) skip the
         # safeguarded loop below; the others restart it from the pivoting result.
+        # (half of the iteration budget at most, so that the safeguarded path keeps the rest)
         pr = _pivot.principal_pivoting(sq.H, sq.c, is_eq, W0, eps=eps, tol=tol,
-                                       max_pivots=max_iter)
+                                       max_pivots=max_iter // 2)
         zt_f, w_f, err_f = _pivot.tableau_polish(sq.C, sq.qt, sq.c - sq.Cq, is_eq, pr)
-        # Certified with a margin (the safeguarded path reports SOLVED up to 50 tol): the
-        # fast path's tableau accumulates rounding, so borderline points get refined below.
+        # Certified with a margin (the final status allows 50 tol): the tableau accumulates
+        # rounding, so borderline points get the safeguarded refinement below.
         fast = pr.done & (err_f <= 5 * tol) & jnp.all(jnp.isfinite(zt_f))
         w_f = jnp.where(jnp.isfinite(w_f), w_f, 0.0)
         if fallback:
             w, it, conv, infeas = dual_active_set(
                 sq.H, sq.c, sq.Cq, is_eq, w_f, is_eq | (w_f > 0), eps=eps, tol=tol,
                 max_iter=max_iter - pr.iterations, skip=fast)
-            zt, w, perr = _run_if(~fast, lambda: polish(sq, w, eps), (zt_f, w_f, err_f))
+            zt, w, perr = _run_if(~fast, lambda: polish(sq, w, eps, steps=_POLISH_STEPS),
+                                  (zt_f, w_f, err_f))
             it = it + pr.iterations
             redo = jnp.zeros((), bool)
         else:

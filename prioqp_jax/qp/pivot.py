@@ -11,7 +11,9 @@ system ``s = M w + c`` (Gauss-Jordan on the diagonal entry ``M_kk``). After pivo
 ``a`` the system reads ``[w_a; s_b] = T [s_a; w_b] + v``: the *basic* variables equal ``v``
 when the others are zero, so the basis ``a`` solves the LCP when ``v >= 0``. Each iteration
 pivots on the most negative entry of ``v`` (a multiplier that must leave the face or a
-violated constraint that must enter it). For positive definite ``M`` every principal pivot is
+violated constraint that must enter it); after ``k`` such pivots it switches to the least
+index with a negative entry (Murty's rule, finite for P-matrices), because in floating point
+the first rule can cycle on degenerate problems. For positive definite ``M`` every principal pivot is
 well defined (``T_kk >= min(eps, 1/|M|) > 0``), and the iteration is a finite
 active-set method whose steps are rank-one updates of the ``k x k`` tableau ``T``:
 
@@ -102,9 +104,12 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
         any_rem = jnp.any(rem)
         # A basic free multiplier never leaves the basis; its value has no sign constraint.
         cand = jnp.where(is_eq & st.basis, jnp.inf, st.v)
-        kn = jnp.argmin(cand)
+        infeasible = cand < -tol
+        # Most negative first (few pivots); after k rule pivots, Murty's least-index rule,
+        # which cannot cycle on a P-matrix (rounding can make the first rule cycle).
+        kn = jnp.where(st.it < k, jnp.argmin(cand), jnp.argmax(infeasible))
         kk = jnp.where(any_rem, jnp.argmax(rem), kn)
-        act = any_rem | (jnp.min(cand) < -tol)
+        act = any_rem | jnp.any(infeasible)
         return kk, act, any_rem
 
     def cond(st: _State):
