@@ -9,9 +9,10 @@ Usage::
 One process, the same problems for every solver. First every solver's solutions are checked
 against DAQP (float64) on a sample; then each is timed (warm-up first, block_until_ready,
 compile time reported apart). Writes ``qp_throughput.json`` and ``qp_throughput.png`` into
-``--out``. Entry points timed for ours: ``prioqp_jax.qp.solve_qp_batch`` (batch-innermost
-fast path; also split over the host's cores with ``shard_map``), ``jax.vmap(solve_qp)``, and
-the gradient (reverse mode through the implicit-differentiation VJP of ``solve_qp``).
+``--out``. Entry points timed for ours: ``prioqp_jax.qp.solve_qp_batch`` (chunked
+principal-pivoting fast path + gathered safeguarded fallback; also split over the host's
+cores with ``shard_map``), ``jax.vmap(solve_qp)``, and the gradient (reverse mode through the
+implicit-differentiation VJP of ``solve_qp``).
 """
 
 from __future__ import annotations
@@ -71,7 +72,7 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--N", type=int, default=6)
     ap.add_argument("--M", type=int, default=4)
-    ap.add_argument("--chunk", type=int, default=256)
+    ap.add_argument("--chunk", type=int, default=32)
     ap.add_argument("--target-batch", type=int, default=32768)
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
@@ -126,7 +127,7 @@ def main():
     def sample(d, k=n_check):
         return [x[:k] for x in d]
 
-    def ours_batch(P, q, G, h):  # not wrapped in jit: solve_qp_batch dispatches per chunk
+    def ours_batch(P, q, G, h):  # solve_qp_batch is jitted inside
         return solve_qp_batch(P, q, G, h, chunk=args.chunk)
     ours_vmap = jax.jit(jax.vmap(solve_qp))
 

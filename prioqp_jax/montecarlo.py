@@ -98,6 +98,11 @@ class MonteCarloSettings:
         kappa_range, l_range: log-uniform ranges of kappa and l.
         speed_limit: per-component speed bound (the rate limit is set equal to it).
         tolerance: relative convergence tolerance on ||K J(T)|| / ||K J(0)||.
+        qp_tol: the QP solver's scaled KKT tolerance (``solve_qp(tol=...)``). None: 1e-11
+            in float64 (near the goals, stacks whose slacks reach 1/l^levels leave KKT
+            errors of a few 1e-11 although the solution agrees with DAQP to 5e-10, which
+            the solver's stricter default, 1e-13, chosen for its 1e-8 agreement tests,
+            reports as INACCURATE), the solver's default in float32.
         seed: PRNG seed (the same seed gives the same teams in both modes, except goals).
         dtype: "float32" or "float64".
     """
@@ -106,13 +111,14 @@ class MonteCarloSettings:
     mode: str = "realizable"
     value_functions: str = "learned"
     dt: float = 0.1
-    num_steps: int = 60
+    num_steps: int = 300
     chunk: int = 500
     box: float = 2.0
     kappa_range: tuple = (1.0, 100.0)
     l_range: tuple = (1e-2, 1e-1)
     speed_limit: float = 0.5
     tolerance: float = 1e-2
+    qp_tol: float | None = None
     seed: int = 0
     dtype: str = "float64"
 
@@ -142,16 +148,26 @@ class MonteCarloSettings:
             raise ValueError(f"speed_limit must be positive, got {self.speed_limit}")
         if not 0 < self.tolerance < 1:
             raise ValueError(f"tolerance must be in (0, 1), got {self.tolerance}")
+        if self.qp_tol is not None and not 0 < self.qp_tol < 1:
+            raise ValueError(f"qp_tol must be in (0, 1) or None, got {self.qp_tol}")
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if self.dtype == "float64" and not jax.config.jax_enable_x64:
             raise ValueError("dtype='float64' needs jax_enable_x64 (the prioqp CLI sets it)")
+
+    @property
+    def solver_tol(self) -> float | None:
+        """The QP tolerance used (None: the solver's default)."""
+        if self.qp_tol is not None:
+            return float(self.qp_tol)
+        return 1e-11 if self.dtype == "float64" else None
 
     def sim_config(self) -> SimConfig:
         controller = ControllerConfig(
             dynamics=single_integrator_team(NUM_ROBOTS),
             speed_limit=self.speed_limit,
             rate_limit=self.speed_limit,
+            solver_options=(("tol", self.solver_tol),) if self.solver_tol else (),
         )
         # record_every = num_steps: two frames (x(0), x(T)), so memory stays O(teams).
         return SimConfig(controller=controller, dt=self.dt, num_steps=int(self.num_steps),
@@ -308,6 +324,7 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
 
     return {
         "settings": {**asdict(settings), "num_devices": mesh.size,
+                     "qp_tol_used": settings.solver_tol,
                      "horizon_s": settings.dt * settings.num_steps},
         "initial_KJ_norm": kj0.tolist(),
         "final_KJ_norm": kjT.tolist(),
@@ -385,7 +402,7 @@ def _cmd_montecarlo(args) -> int:
     settings = MonteCarloSettings(
         teams=args.teams, mode=args.mode, value_functions=args.value_functions,
         dt=args.dt, num_steps=args.steps, chunk=args.chunk, tolerance=args.tolerance,
-        seed=args.seed, dtype=args.dtype,
+        seed=args.seed, dtype=args.dtype, qp_tol=args.qp_tol,
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -430,12 +447,15 @@ def add_subcommands(subparsers) -> None:
     p.add_argument("--value-functions", choices=("learned", "analytic"), default="learned",
                    help="task value functions (default: the shipped learned networks)")
     p.add_argument("--dt", type=_positive_float, default=0.1, help="step in s (default 0.1)")
-    p.add_argument("--steps", type=_positive_int, default=60,
-                   help="number of steps (default 60, i.e. 6 s)")
+    p.add_argument("--steps", type=_positive_int, default=300,
+                   help="number of steps (default 300, i.e. 30 s)")
     p.add_argument("--chunk", type=_positive_int, default=500,
                    help="teams per compiled call (default 500)")
     p.add_argument("--tolerance", type=_unit_interval, default=1e-2,
                    help="relative tolerance on ||KJ(T)||/||KJ(0)|| (default 1e-2)")
+    p.add_argument("--qp-tol", type=_unit_interval, default=None,
+                   help="QP scaled KKT tolerance (default 1e-11 in float64, the solver's "
+                        "default in float32)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float64",
                    help="arithmetic of the rollout (default float64: in float32 the QP "

@@ -15,8 +15,9 @@ KKT matrix ``K = [[P, C_a'], [C_a, 0]]``, ``C_a = [A; G_a]``. With ``w = (wz, wa
 
 Dependent active rows make ``C_a P^{-1} C_a'`` singular; the system is then solved on
 unit-diagonal scaling with a proximal regularization ``eps`` and iterative refinement from
-zero, which converges to the minimum-norm ``wa`` (the pseudo-inverse choice). The cost is one
-``k x k`` factorization and a few triangular solves: one iteration of the forward solver.
+zero, which converges to the minimum-norm ``wa`` (the pseudo-inverse choice). The regularized
+inverse is built by principal pivots on the active rows (:mod:`prioqp_jax.qp.pivot`), so the
+cost is that of the forward's fast path on a warm start: ``|a|`` rank-one updates.
 Gradients are those of the piecewise-smooth solution map on the current active piece; at an
 active-set change (weakly active constraints) they are one of the one-sided derivatives.
 """
@@ -28,7 +29,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from prioqp_jax.qp.active_set import cho_solve, cholesky
+from prioqp_jax.qp.pivot import principal_pivoting
 from prioqp_jax.qp.solution import QPSolution
 
 
@@ -68,15 +69,18 @@ def kkt_vjp(P, q, G, h, A, b, sol: QPSolution, gz, gy_ineq, gy_eq, *, eps, refin
         r = jnp.where(r > 0, r, 1.0)
         Ht = H / (r[:, None] * r[None, :])
         rhs = (CPi @ gz - gy) / r
-        idx = jnp.arange(k)
         both = active[:, None] & active[None, :]
-        M = jnp.where(both, Ht, 0.0) + jnp.where(
-            idx[:, None] == idx[None, :], jnp.where(active, eps, 1.0)[:, None], 0.0)
-        L = cholesky(M)
         Hm = jnp.where(both, Ht, 0.0)
+        # (Hm_aa + eps I)^{-1} by principal pivots on the active rows (rank-one updates that
+        # stay elementwise under vmap, like the forward's fast path), then refinement.
+        none = jnp.zeros((k,), bool)
+        pr = principal_pivoting(Hm, jnp.zeros((k,), q.dtype), none, active, eps=eps,
+                                tol=0.0, max_pivots=0)
+        af = active.astype(q.dtype)
+        R = pr.T * af[:, None] * af[None, :]
         u = jnp.zeros((k,), q.dtype)
         for _ in range(refine):
-            u = u + cho_solve(L, jnp.where(active, rhs - Hm @ u, 0.0))
+            u = u + R @ jnp.where(active, rhs - Hm @ u, 0.0)
         wa = jnp.where(active, u / r, 0.0)
     wz = pinv(gz - C.T @ wa)
     q_bar = -wz

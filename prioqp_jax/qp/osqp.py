@@ -6,6 +6,7 @@ needs many iterations and is much slower than the active-set method on small den
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from prioqp_jax.qp.active_set import kkt_residual
@@ -16,9 +17,17 @@ def solve_osqp(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol):
     """Solve one QP with ``jaxopt.OSQP``; same arguments as the active-set kernel."""
     from jaxopt import OSQP  # imported lazily: jaxopt is only needed for this method
 
+    dtype = q.dtype
+    if dtype != jnp.float64 and jax.config.jax_enable_x64:
+        # With x64 on, jaxopt's OSQP mixes float64 constants into a float32 run and fails
+        # to trace ("cond branches must have equal output types"): run it in float64 and
+        # return float32 results.
+        up = [x.astype(jnp.float64) for x in (P, q, G, h, A, b, y0_ineq, y0_eq)]
+        sol = solve_osqp(*up, warm, max_iter=max_iter, tol=tol)
+        return sol._replace(**{f: getattr(sol, f).astype(dtype)
+                               for f in ("z", "y_ineq", "y_eq", "kkt_residual")})
     n = q.shape[0]
     m, p = G.shape[0], A.shape[0]
-    dtype = q.dtype
     finite = (jnp.all(jnp.isfinite(P)) & jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(G))
               & jnp.all(jnp.isfinite(h)) & jnp.all(jnp.isfinite(A)) & jnp.all(jnp.isfinite(b)))
     Pm = jnp.diag(P) if P.ndim == 1 else P

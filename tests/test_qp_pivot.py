@@ -1,0 +1,142 @@
+"""The principal-pivoting fast path (prioqp_jax.qp.pivot) and how the solvers use it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from prioqp_jax import QPStatus, solve_qp
+from prioqp_jax.qp import active_set as _as
+from prioqp_jax.qp import solve_qp_batch
+from prioqp_jax.qp.pivot import principal_pivoting
+from prioqp_jax.qp.problems import compare_to_reference, controller_family, dense_family
+
+EPS = 1e-12
+
+
+def _dual(batch, k):
+    """Scaled dual (H, c) of problem k of a diagonal-P batch, as the solver builds it."""
+    P, q, G, h = (jnp.asarray(x[k]) for x in batch[:4])
+    m = G.shape[0]
+    sq = _as._scale(jnp.sqrt(P), q, G, h, jnp.zeros((m,), bool))
+    return np.asarray(sq.H), np.asarray(sq.c)
+
+
+def test_basis_solves_the_regularized_lcp_and_tableau_is_the_face_inverse():
+    rng = np.random.default_rng(0)
+    batch = controller_family(rng, 40, 3, 3, repeat=1)
+    well = 0
+    for k in range(40):
+        H, c = _dual(batch, k)
+        m = H.shape[0]
+        pr = principal_pivoting(jnp.asarray(H), jnp.asarray(c), jnp.zeros(m, bool),
+                                jnp.zeros(m, bool), eps=EPS, tol=1e-13, max_pivots=50)
+        assert bool(pr.done)
+        a = np.asarray(pr.basis)
+        w = np.asarray(pr.w)
+        M = H + EPS * np.eye(m)
+        s = M @ w + c
+        # complementarity of the regularized LCP, checked in plain NumPy
+        assert np.all(w >= 0) and np.all(w[~a] == 0)
+        np.testing.assert_allclose(s[a], 0.0, atol=1e-9 * max(1.0, np.abs(w).max()))
+        assert np.all(s[~a] >= -1e-9)
+        Maa = M[np.ix_(a, a)]
+        # the face inverse, where NumPy's own inverse is trustworthy (dependent rows make
+        # M_aa's condition number ~1/eps)
+        if a.any() and np.linalg.cond(Maa) < 1e6:
+            well += 1
+            Minv = np.linalg.inv(Maa)
+            T = np.asarray(pr.T)[np.ix_(a, a)]
+            np.testing.assert_allclose(T, Minv, rtol=1e-8, atol=1e-10 * np.abs(Minv).max())
+    assert well >= 20
+
+
+def test_warm_start_from_the_optimal_face_needs_no_rule_pivot():
+    rng = np.random.default_rng(1)
+    batch = controller_family(rng, 20, 4, 3, repeat=0)
+    for k in range(20):
+        H, c = _dual(batch, k)
+        m = H.shape[0]
+        args = (jnp.asarray(H), jnp.asarray(c), jnp.zeros(m, bool))
+        cold = principal_pivoting(*args, jnp.zeros(m, bool), eps=EPS, tol=1e-13,
+                                  max_pivots=50)
+        warm = principal_pivoting(*args, cold.basis, eps=EPS, tol=1e-13, max_pivots=50)
+        assert bool(warm.done) and int(warm.iterations) == 0
+        np.testing.assert_allclose(warm.w, cold.w, atol=1e-10)
+
+
+def test_pivot_cap_hands_over_to_the_safeguarded_path():
+    rng = np.random.default_rng(2)
+    batch = dense_family(rng, 30, 6, 12, diagonal=True)
+    d = [jnp.asarray(x) for x in batch[:4]]
+    A = jnp.zeros((30, 0, 6))
+    b = jnp.zeros((30, 0))
+    y0 = jnp.zeros((30, 12))
+    ye = jnp.zeros((30, 0))
+    eps, tol = _as.default_eps(jnp.float64), _as.default_tol(jnp.float64)
+
+    def staged(fallback, max_iter):
+        return jax.vmap(lambda *a: _as.solve_active_set_staged(
+            *a, False, max_iter=max_iter, tol=tol, eps=eps, fallback=fallback))(
+            *d, A, b, y0, ye)
+
+    # a budget of 2 (one rule pivot) leaves most problems to the safeguarded path ...
+    _, redo = staged(False, 2)
+    assert np.asarray(redo).sum() >= 10
+    # ... which solves them; the full budget matches the reference everywhere
+    sol, redo = staged(True, 50)
+    assert not np.asarray(redo).any()
+    assert np.all(np.asarray(sol.status) == QPStatus.SOLVED)
+    r = compare_to_reference(batch, sol.z, sol.status, solver="quadprog")
+    assert r["disagree"] == 0 and r["agree"] >= 29, r
+
+
+def test_vmap_gathers_fallback_lanes_and_matches_single_solves():
+    """Under vmap, lanes the fast path cannot certify (non-finite data, infeasible, tiny
+    iteration budget) are re-solved apart; every lane equals its single-problem solve."""
+    rng = np.random.default_rng(3)
+    batch = controller_family(rng, 48, 3, 3, repeat=1)
+    P, q, G, h = (jnp.asarray(x) for x in batch[:4])
+    h = h.at[5, 0].set(jnp.nan)  # NONFINITE_INPUT
+    G = G.at[7].set(0.0).at[7, 0, 0].set(1.0)
+    h = h.at[7, 0].set(-1.0)  # row 0 of problem 7: z_0 <= -1 ...
+    G = G.at[7, 1, 0].set(-1.0)
+    h = h.at[7, 1].set(-1.0)  # ... and -z_0 <= -1: infeasible
+    vm = jax.jit(jax.vmap(solve_qp))(P, q, G, h)
+    st = np.asarray(vm.status)
+    assert st[5] == QPStatus.NONFINITE_INPUT and st[7] == QPStatus.PRIMAL_INFEASIBLE
+    assert np.all(np.isfinite(np.asarray(vm.z)))
+    for k in range(48):
+        one = solve_qp(P[k], q[k], G[k], h[k])
+        assert int(one.status) == st[k], k
+        np.testing.assert_allclose(vm.z[k], one.z, rtol=1e-9, atol=1e-9)
+
+
+def test_solve_qp_batch_dense_hessian_and_equalities_match_vmap():
+    rng = np.random.default_rng(4)
+    batch = dense_family(rng, 70, 7, 9, p=2, diagonal=False)
+    d = [jnp.asarray(x) for x in batch]
+    fast = solve_qp_batch(*d, chunk=16)  # 70 = 4 chunks + 2 padded
+    slow = jax.jit(jax.vmap(solve_qp))(*d)
+    np.testing.assert_array_equal(fast.status, slow.status)
+    np.testing.assert_allclose(fast.z, slow.z, rtol=1e-9, atol=1e-9)
+    # (multipliers are not unique: 11 rows in 7 dimensions are dependent when active)
+    r = compare_to_reference(batch, fast.z, fast.status, solver="quadprog")
+    assert r["disagree"] == 0 and r["agree"] + r["certified"] == r["n"], r
+
+
+def test_solve_qp_batch_gradient_matches_vmap_gradient():
+    rng = np.random.default_rng(5)
+    batch = controller_family(rng, 24, 2, 3, repeat=0)
+    P, q, G, h = (jnp.asarray(x) for x in batch[:4])
+    w = jnp.asarray(rng.standard_normal(q.shape))
+
+    def loss_batch(q, h):
+        return jnp.sum(w * solve_qp_batch(P, q, G, h, chunk=8).z)
+
+    def loss_vmap(q, h):
+        return jnp.sum(w * jax.vmap(solve_qp)(P, q, G, h).z)
+
+    gb = jax.grad(loss_batch, argnums=(0, 1))(q, h)
+    gv = jax.grad(loss_vmap, argnums=(0, 1))(q, h)
+    for a, b in zip(gb, gv, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
