@@ -140,3 +140,17 @@ def test_solve_qp_batch_gradient_matches_vmap_gradient():
     gv = jax.grad(loss_vmap, argnums=(0, 1))(q, h)
     for a, b in zip(gb, gv, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
+
+
+def test_nested_vmap_and_unbatched_arguments():
+    rng = np.random.default_rng(6)
+    b = controller_family(rng, 12, 2, 3, repeat=0)
+    P, q, G, h = (jnp.asarray(x) for x in b[:4])
+    flat = jax.vmap(solve_qp)(P, q, G, h)
+    nested = jax.jit(jax.vmap(jax.vmap(solve_qp)))(
+        *(x.reshape((3, 4) + x.shape[1:]) for x in (P, q, G, h)))
+    np.testing.assert_allclose(np.asarray(nested.z).reshape(flat.z.shape), flat.z, atol=1e-12)
+    shared = jax.vmap(solve_qp, in_axes=(None, 0, 0, 0))(P[0], q[:4], G[:4], h[:4])
+    for i in range(4):
+        one = solve_qp(P[0], q[i], G[i], h[i])
+        np.testing.assert_allclose(shared.z[i], one.z, atol=1e-12)

@@ -18,8 +18,14 @@ Method (see ``docs`` in :func:`solve_qp_active_set`):
    (equality multipliers free), ``H = C~ C~'`` (unit diagonal, **singular** whenever rows are
    linearly dependent, e.g. all-pairs priority rows) and ``c = d~ + C~ q~``. Its gradient
    ``s = Hw + c`` is the primal slack ``d~ - C~ z~`` for ``z~ = -(q~ + C~'w)``.
-3. *Active set with proximal steps.* A working set ``W`` of free dual variables is kept. Each
-   iteration takes a proximal step on the face ``{w_i = 0, i not in W}``::
+3. *Fast path: principal pivoting* (:mod:`prioqp_jax.qp.pivot`). The regularized dual LCP
+   with ``M = H + eps I`` is solved by principal pivots, each a rank-one update of a
+   ``k x k`` tableau (elementwise work, no factorization), followed by one refinement step
+   with the tableau's face inverse. When the result passes the KKT test with a margin
+   (almost always), that is the answer; otherwise the safeguarded method below restarts
+   from it. Under ``vmap`` the lanes that need it are gathered and solved apart.
+4. *Safeguarded active set with proximal steps.* A working set ``W`` of free dual variables
+   is kept. Each iteration takes a proximal step on the face ``{w_i = 0, i not in W}``::
 
        (H_WW + eps I) w+_W = -c_W + eps w_W        (repeated R times, one factorization)
 
@@ -31,12 +37,13 @@ Method (see ``docs`` in :func:`solve_qp_active_set`):
    every violated primal constraint enters ``W``. The loop stops when the primal is feasible
    to ``tol`` and ``|s_i| <= tol`` on every positive multiplier (complementarity);
    stationarity holds by construction.
-4. *Infeasibility.* A primal-infeasible problem has an unbounded dual; ``w`` grows along a
+5. *Infeasibility.* A primal-infeasible problem has an unbounded dual; ``w`` grows along a
    Farkas ray (``C'w = 0``, ``d'w < 0``), which is detected and reported.
+6. *Refinement.* The safeguarded result is refined on its face (:func:`polish`).
 
-The kernel is written for one problem: batch it with ``jax.vmap`` (all lanes then iterate as
-long as the slowest one) or use :func:`prioqp_jax.qp.batch.solve_qp_batch` for the fast
-batch-innermost path.
+The kernel is written for one problem: batch it with ``jax.vmap`` (the fast path's lanes
+then pivot as long as the slowest one) or use :func:`prioqp_jax.qp.batch.solve_qp_batch`,
+which processes the batch in small chunks.
 """
 
 from __future__ import annotations
@@ -309,45 +316,6 @@ def polish(sq: ScaledQP, w, eps, steps=3):
     return zt, w, err
 
 
-def face_solve(sq: ScaledQP, w):
-    """The primal point of the final face by least squares; returns ``(z~, w, err)``.
-
-    With ``a`` the face (positive multipliers and equalities), the face minimizer is
-    ``z~ = -q~ + C~_a^+ (d~_a + C~_a q~)`` and its multipliers the minimum-norm solution of
-    ``C~_a' w_a = -(z~ + q~)``. Both come from SVD least squares on ``C~_a`` itself, so the
-    error follows the condition number of the active rows, not its square as in anything
-    built on ``H``: this rescues faces with huge multipliers on nearly dependent rows
-    (slacks ~ 1/l^levels), where refinement through ``H`` stalls. Batched LAPACK is slow on
-    tiny matrices, so only the safeguarded path (rare lanes) calls this.
-    """
-    is_eq = sq.is_eq
-    a = is_eq | (w > 0)
-    Ca = jnp.where(a[:, None], sq.C, 0.0)
-    dt = sq.c - sq.Cq
-    dz = jnp.linalg.lstsq(Ca, jnp.where(a, dt, 0.0) + Ca @ sq.qt)[0]
-    zt = dz - sq.qt
-    wa = jnp.where(a, jnp.linalg.lstsq(Ca.T, -dz)[0], 0.0)
-    neg = jnp.max(jnp.where(is_eq, 0.0, -wa), initial=0.0)
-    wa = jnp.where(is_eq, wa, jnp.maximum(wa, 0.0))
-    s = dt - sq.C @ zt
-    err = jnp.max(jnp.where(is_eq, jnp.abs(s), jnp.maximum(-s, 0.0)), initial=0.0)
-    err = jnp.maximum(err, jnp.max(jnp.where(~is_eq & (wa > 0), jnp.abs(s), 0.0), initial=0.0))
-    ok = jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(wa))
-    return zt, wa, jnp.where(ok, jnp.maximum(err, neg), jnp.inf)
-
-
-def _refine_face(sq: ScaledQP, w, eps):
-    """The best (smallest scaled KKT error) of :func:`polish` and two :func:`face_solve`."""
-    best = polish(sq, w, eps, steps=_POLISH_STEPS)
-    w = best[1]
-    for _ in range(2):  # a second pass drops rows whose least-squares multiplier is < 0
-        cand = face_solve(sq, w)
-        w = cand[1]
-        better = cand[2] < best[2]
-        best = tuple(jnp.where(better, c, b) for c, b in zip(cand, best, strict=True))
-    return best
-
-
 # --------------------------------------------------------------------------------------------
 # public single-instance solver
 # --------------------------------------------------------------------------------------------
@@ -444,7 +412,8 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
             w, it, conv, infeas = dual_active_set(
                 sq.H, sq.c, sq.Cq, is_eq, w_f, is_eq | (w_f > 0), eps=eps, tol=tol,
                 max_iter=max_iter - pr.iterations, skip=fast)
-            zt, w, perr = _run_if(~fast, lambda: _refine_face(sq, w, eps), (zt_f, w_f, err_f))
+            zt, w, perr = _run_if(~fast, lambda: polish(sq, w, eps, steps=_POLISH_STEPS),
+                                  (zt_f, w_f, err_f))
             it = it + pr.iterations
             redo = jnp.zeros((), bool)
         else:

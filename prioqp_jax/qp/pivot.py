@@ -13,8 +13,8 @@ when the others are zero, so the basis ``a`` solves the LCP when ``v >= 0``. Eac
 pivots on the most negative entry of ``v`` (a multiplier that must leave the face or a
 violated constraint that must enter it); after ``k`` such pivots it switches to the least
 index with a negative entry (Murty's rule, finite for P-matrices), because in floating point
-the first rule can cycle on degenerate problems. For positive definite ``M`` every principal pivot is
-well defined (``T_kk >= min(eps, 1/|M|) > 0``), and the iteration is a finite
+the first rule can cycle on degenerate problems. For positive definite ``M`` every
+principal pivot is well defined (``T_kk >= min(eps, 1/|M|) > 0``), and the iteration is an
 active-set method whose steps are rank-one updates of the ``k x k`` tableau ``T``:
 
     T' = T~ - u rho',   u = T[:, k] + e_k,   rho_j = T_kj / T_kk (j != k),  rho_k = -1 / T_kk,
