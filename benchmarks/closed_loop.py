@@ -179,6 +179,8 @@ def main(argv=None) -> int:
     ap.add_argument("--dtypes", type=str, default="float32,float64")
     ap.add_argument("--scaling-n", type=str, default=None, help="comma list of robot counts")
     ap.add_argument("--scaling-m", type=str, default=None, help="comma list of task counts")
+    ap.add_argument("--scaling-batch", type=int, default=None,
+                    help="teams per scaling point (default 64 with --quick, else 1024)")
     args = ap.parse_args(argv)
     quick = args.quick
     steps = args.steps or (10 if quick else 50)
@@ -258,7 +260,7 @@ def main(argv=None) -> int:
             _, wall = numpy_osqp_loop(jax.tree_util.tree_map(lambda a: a[0], scen), ctrl, steps)
             record("numpy+osqp", dname, 1, 0.0, wall, None, 0)
 
-    Bs = 64 if quick else 1024
+    Bs = args.scaling_batch or (64 if quick else 1024)
     for N in ns:
         for M in ms:
             scen, ctrl = scaling_batch(N, M, Bs, jnp.float32, key)

@@ -85,7 +85,18 @@ def test_build_scenarios_batches_team_data():
     assert scen.schedule.upper.shape == (2, 1, 4, 4)
 
 
-@pytest.mark.parametrize("argv", [["--teams", "0"], ["--tolerance", "2"], ["--mode", "x"]])
+def test_qp_tolerance_setting():
+    assert MonteCarloSettings().solver_tol == 1e-11  # float64 default (see its docstring)
+    assert MonteCarloSettings(dtype="float32").solver_tol is None
+    assert MonteCarloSettings(qp_tol=1e-9).solver_tol == 1e-9
+    opts = dict(MonteCarloSettings().sim_config().controller.solver_options)
+    assert opts == {"tol": 1e-11}
+    with pytest.raises(ValueError, match="qp_tol"):
+        MonteCarloSettings(qp_tol=2.0)
+
+
+@pytest.mark.parametrize("argv", [["--teams", "0"], ["--tolerance", "2"], ["--mode", "x"],
+                                  ["--qp-tol", "0"]])
 def test_cli_bad_args_exit_2(argv, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["montecarlo", "--out", str(tmp_path), *argv])

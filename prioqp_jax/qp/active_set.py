@@ -39,7 +39,8 @@ Method (see ``docs`` in :func:`solve_qp_active_set`):
    stationarity holds by construction.
 5. *Infeasibility.* A primal-infeasible problem has an unbounded dual; ``w`` grows along a
    Farkas ray (``C'w = 0``, ``d'w < 0``), which is detected and reported.
-6. *Refinement.* The safeguarded result is refined on its face (:func:`polish`).
+6. *Refinement.* The safeguarded result is refined on its face (:func:`polish` through ``H``,
+   and :func:`face_solve` by a QR of the active rows, for huge multipliers).
 
 The kernel is written for one problem: batch it with ``jax.vmap`` (the fast path's lanes
 then pivot as long as the slowest one) or use :func:`prioqp_jax.qp.batch.solve_qp_batch`,
@@ -316,6 +317,89 @@ def polish(sq: ScaledQP, w, eps, steps=3):
     return zt, w, err
 
 
+def _face_qr(C, qt, dt, a):
+    """Face point and multipliers from a Gram-Schmidt QR of the face rows ``C[a]``.
+
+    Classical Gram-Schmidt with one reorthogonalization (as accurate as Householder here)
+    gives ``C_a = R Q`` with orthonormal rows ``Q`` (rows dependent on earlier ones are
+    skipped). The face minimizer ``z~ = -q~ + Q' alpha`` solves ``R alpha = d~_a + C_a q~``
+    by forward substitution, the multipliers ``R' w = -alpha`` by back substitution (zero
+    on skipped rows). No LAPACK: batched LAPACK on tiny matrices is slow, and its
+    ``lstsq`` deadlocked inside a two-device sharded program.
+    """
+    k, n = C.shape
+    dtype = C.dtype
+    Cq = C @ qt
+
+    def gram_schmidt(i, st):
+        Q, R, ind = st
+        ci = C[i]
+        coef = Q @ ci
+        v = ci - Q.T @ coef
+        c2 = Q @ v
+        v = v - Q.T @ c2
+        coef = coef + c2
+        nrm = jnp.sqrt(jnp.sum(v * v))
+        ok = a[i] & (nrm > 1e-10 * jnp.sqrt(jnp.sum(ci * ci)))
+        Q = Q.at[i].set(jnp.where(ok, v / jnp.where(ok, nrm, 1.0), 0.0))
+        R = R.at[i].set(jnp.where(a[i], coef, 0.0)).at[i, i].set(jnp.where(ok, nrm, 0.0))
+        return Q, R, ind.at[i].set(ok)
+
+    Q, R, ind = lax.fori_loop(0, k, gram_schmidt, (jnp.zeros((k, n), dtype),
+                                                   jnp.zeros((k, k), dtype),
+                                                   jnp.zeros((k,), bool)))
+    piv = jnp.where(ind, jnp.diagonal(R), 1.0)
+
+    def forward(i, al):  # R[i, j >= i] holds no earlier coefficient: al[i] is still 0
+        return al.at[i].set(jnp.where(ind[i], (dt[i] + Cq[i] - R[i] @ al) / piv[i], 0.0))
+
+    alpha = lax.fori_loop(0, k, forward, jnp.zeros((k,), dtype))
+
+    def backward(t, w):
+        j = k - 1 - t
+        return w.at[j].set(jnp.where(ind[j], (-alpha[j] - R[:, j] @ w) / piv[j], 0.0))
+
+    w = lax.fori_loop(0, k, backward, jnp.zeros((k,), dtype))
+    return Q.T @ alpha - qt, w
+
+
+def face_solve(sq: ScaledQP, w, passes: int = 4):
+    """Refine the final face in the primal, at the condition number of the active rows.
+
+    :func:`polish` works through ``H = C~C~'``, whose condition number is that of the
+    rows squared: with huge multipliers on nearly dependent rows (lower slacks ~ 1/l^levels)
+    it stalls at errors of 1e-6 although DAQP/quadprog solve the problem to 1e-15. Here the
+    face point comes from a QR of the face rows (:func:`_face_qr`); when a multiplier comes
+    out negative (a degenerate face with more rows than needed), the most negative row
+    leaves the face and the QR is redone, ``passes`` times at most. Returns
+    ``(z~, w, err)`` as :func:`polish`.
+    """
+    is_eq = sq.is_eq
+    dt = sq.c - sq.Cq
+    a = is_eq | (w > 0)
+    for _ in range(passes):
+        zt, wa = _face_qr(sq.C, sq.qt, dt, a)
+        cand = jnp.where(is_eq | ~a, jnp.inf, wa)
+        drop = (jnp.arange(a.shape[0]) == jnp.argmin(cand)) & (jnp.min(cand) < 0)
+        a = a & ~drop
+    neg = jnp.max(jnp.where(is_eq, 0.0, -wa), initial=0.0)
+    wa = jnp.where(is_eq, wa, jnp.maximum(wa, 0.0))
+    s = dt - sq.C @ zt
+    err = jnp.max(jnp.where(is_eq, jnp.abs(s), jnp.maximum(-s, 0.0)), initial=0.0)
+    err = jnp.maximum(err, jnp.max(jnp.where(~is_eq & (wa > 0), jnp.abs(s), 0.0), initial=0.0))
+    err = jnp.maximum(err, neg)
+    ok = jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(wa))
+    return zt, wa, jnp.where(ok, err, jnp.inf)
+
+
+def _refine_face(sq: ScaledQP, w, eps):
+    """The better (smaller scaled KKT error) of :func:`polish` and :func:`face_solve`."""
+    zp, wp, ep = polish(sq, w, eps, steps=_POLISH_STEPS)
+    zf, wf, ef = face_solve(sq, wp)
+    better = ef < ep
+    return jnp.where(better, zf, zp), jnp.where(better, wf, wp), jnp.minimum(ef, ep)
+
+
 # --------------------------------------------------------------------------------------------
 # public single-instance solver
 # --------------------------------------------------------------------------------------------
@@ -412,8 +496,7 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
             w, it, conv, infeas = dual_active_set(
                 sq.H, sq.c, sq.Cq, is_eq, w_f, is_eq | (w_f > 0), eps=eps, tol=tol,
                 max_iter=max_iter - pr.iterations, skip=fast)
-            zt, w, perr = _run_if(~fast, lambda: polish(sq, w, eps, steps=_POLISH_STEPS),
-                                  (zt_f, w_f, err_f))
+            zt, w, perr = _run_if(~fast, lambda: _refine_face(sq, w, eps), (zt_f, w_f, err_f))
             it = it + pr.iterations
             redo = jnp.zeros((), bool)
         else:

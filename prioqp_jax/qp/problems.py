@@ -181,7 +181,9 @@ def compare_to_reference(batch: QPBatch, z, status=None, *, tol=1e-8, solver="da
 
     A problem *agrees* when ``|z - z_ref|_inf <= tol * max(1, |z_ref|_inf)``. On
     ill-conditioned problems (tiny ``l`` with dependent rows) the references themselves are
-    only accurate to ~1e-8; a disagreement is *certified* when, in extended precision, our
+    only accurate to ~1e-8 (a reference point that violates the constraints by more than
+    1e-9 is replaced by the other solver's when that one is more feasible); a disagreement
+    is *certified* when, in extended precision, our
     ``z`` is at least as feasible (violation <= 1e-12 scale) and its objective is not larger
     than the reference's (then ours is the better point of the two).
 
@@ -205,6 +207,16 @@ def compare_to_reference(batch: QPBatch, z, status=None, *, tol=1e-8, solver="da
         if not ok:
             failed += 1
             continue
+        gscale = max(1.0, np.abs(batch.G[k]).max(), np.abs(batch.h[k]).max())
+        if _violation_ld(batch.G[k], batch.h[k], A, b, x) > 1e-9 * gscale:
+            # The reference itself is infeasible (DAQP on slacks ~ 1/l^levels): use the
+            # other reference solver when its point is more feasible.
+            other = "quadprog" if solver == "daqp" else "daqp"
+            x2, ok2 = reference_solve(batch.P[k], batch.q[k], batch.G[k], batch.h[k], A, b,
+                                      other)
+            if ok2 and (_violation_ld(batch.G[k], batch.h[k], A, b, x2)
+                        < _violation_ld(batch.G[k], batch.h[k], A, b, x)):
+                x = x2
         if status is not None and int(status[k]) != 0:
             flagged += 1  # we did not claim SOLVED (e.g. INACCURATE): reported, not compared
             continue
@@ -217,7 +229,6 @@ def compare_to_reference(batch: QPBatch, z, status=None, *, tol=1e-8, solver="da
         f_ours = _objective_ld(batch.P[k], batch.q[k], z[k])
         f_ref = _objective_ld(batch.P[k], batch.q[k], x)
         v_ours = _violation_ld(batch.G[k], batch.h[k], A, b, z[k])
-        gscale = max(1.0, np.abs(batch.G[k]).max(), np.abs(batch.h[k]).max())
         if v_ours <= 1e-12 * gscale and f_ours <= f_ref + 1e-13 * max(1.0, abs(float(f_ref))):
             cert += 1
         else:
