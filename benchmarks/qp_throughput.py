@@ -296,28 +296,41 @@ def main():
     with open(os.path.join(args.out, "qp_throughput.json"), "w") as f:
         json.dump(res, f, indent=1, default=float)
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for name, rows in R.items():
-            bs = [r["batch"] for r in rows]
-            qs = [r["qp_per_s"] for r in rows]
-            if len(rows) > 1:
-                ax.loglog(bs, qs, "o-", label=name)
-            else:
-                ax.axhline(qs[0], ls="--", lw=1, label=name, color=None)
-        ax.set_xlabel("batch size")
-        ax.set_ylabel("QP/s")
-        ax.set_title(f"n={n}, m={m} (N={args.N}, M={args.M}), {os.cpu_count()} CPU cores")
-        ax.legend(fontsize=6, loc="best")
-        fig.tight_layout()
-        fig.savefig(os.path.join(args.out, "qp_throughput.png"), dpi=130)
+        plot(res, os.path.join(args.out, "qp_throughput.png"))
     except Exception as e:  # plotting must not lose the measurements
         log("plot failed:", e)
     log("wrote", os.path.join(args.out, "qp_throughput.json"))
+
+
+def plot(res: dict, path: str) -> None:
+    """QP/s against batch size for our entry points; one dashed line per peer."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 5))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, (name, rows) in enumerate(res["results"].items()):
+        c = colors[k % len(colors)]
+        bs = [r["batch"] for r in rows]
+        qs = [r["qp_per_s"] for r in rows]
+        if len(rows) > 1:
+            ax.loglog(bs, qs, "o-", color=c, label=name)
+        else:
+            ax.axhline(qs[0], ls=(0, (4, 2)) if k % 2 else ":", lw=1.2, color=c,
+                       label=f"{name} (B = {bs[0]})")
+    ax.axhline(1e6, color="k", lw=2, alpha=0.4, label="target 1,000,000 QP/s (float64)")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("batch size")
+    ax.set_ylabel("QP/s")
+    ax.set_title(f"n={res['n']}, m={res['m']} (N={res['N']}, M={res['M']}), "
+                 f"{res['info']['cpu_count']} CPU cores")
+    ax.legend(fontsize=6, loc="lower right", ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
