@@ -458,7 +458,7 @@ def add_subcommands(subparsers) -> None:
                         "default in float32)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float64",
-                   help="arithmetic of the rollout (default float64: in float32 the QP "
-                        "reports INACCURATE on ~20%% of teams)")
+                   help="arithmetic of the rollout (default float64: float32 cannot resolve "
+                        "the slacks of deep stacks and reports INACCURATE steps)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_montecarlo)

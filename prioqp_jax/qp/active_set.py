@@ -376,12 +376,16 @@ def face_solve(sq: ScaledQP, w, passes: int = 4):
     """
     is_eq = sq.is_eq
     dt = sq.c - sq.Cq
-    a = is_eq | (w > 0)
-    for _ in range(passes):
+    def one_pass(_, carry):
+        a, _, _ = carry
         zt, wa = _face_qr(sq.C, sq.qt, dt, a)
         cand = jnp.where(is_eq | ~a, jnp.inf, wa)
         drop = (jnp.arange(a.shape[0]) == jnp.argmin(cand)) & (jnp.min(cand) < 0)
-        a = a & ~drop
+        return a & ~drop, zt, wa
+
+    a0 = is_eq | (w > 0)
+    _, zt, wa = lax.fori_loop(0, passes, one_pass,
+                              (a0, jnp.zeros_like(sq.qt), jnp.zeros_like(w)))
     neg = jnp.max(jnp.where(is_eq, 0.0, -wa), initial=0.0)
     wa = jnp.where(is_eq, wa, jnp.maximum(wa, 0.0))
     s = dt - sq.C @ zt
