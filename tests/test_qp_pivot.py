@@ -11,6 +11,8 @@ from prioqp_jax.qp.pivot import principal_pivoting
 from prioqp_jax.qp.problems import compare_to_reference, controller_family, dense_family
 
 EPS = 1e-12
+# jitted once (one problem shape per test): eager calls would re-trace the while loop
+_pivot = jax.jit(principal_pivoting, static_argnames=("eps", "tol", "max_pivots"))
 
 
 def _dual(batch, k):
@@ -28,8 +30,8 @@ def test_basis_solves_the_regularized_lcp_and_tableau_is_the_face_inverse():
     for k in range(40):
         H, c = _dual(batch, k)
         m = H.shape[0]
-        pr = principal_pivoting(jnp.asarray(H), jnp.asarray(c), jnp.zeros(m, bool),
-                                jnp.zeros(m, bool), eps=EPS, tol=1e-13, max_pivots=50)
+        pr = _pivot(jnp.asarray(H), jnp.asarray(c), jnp.zeros(m, bool), jnp.zeros(m, bool),
+                    eps=EPS, tol=1e-13, max_pivots=50)
         assert bool(pr.done)
         a = np.asarray(pr.basis)
         w = np.asarray(pr.w)
@@ -57,9 +59,8 @@ def test_warm_start_from_the_optimal_face_needs_no_rule_pivot():
         H, c = _dual(batch, k)
         m = H.shape[0]
         args = (jnp.asarray(H), jnp.asarray(c), jnp.zeros(m, bool))
-        cold = principal_pivoting(*args, jnp.zeros(m, bool), eps=EPS, tol=1e-13,
-                                  max_pivots=50)
-        warm = principal_pivoting(*args, cold.basis, eps=EPS, tol=1e-13, max_pivots=50)
+        cold = _pivot(*args, jnp.zeros(m, bool), eps=EPS, tol=1e-13, max_pivots=50)
+        warm = _pivot(*args, cold.basis, eps=EPS, tol=1e-13, max_pivots=50)
         assert bool(warm.done) and int(warm.iterations) == 0
         np.testing.assert_allclose(warm.w, cold.w, atol=1e-10)
 
