@@ -311,9 +311,7 @@ def polish(sq: ScaledQP, w, eps, steps=3):
         w = w + dw
     w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
     # final scaled KKT error measured on z~ itself (used to flag INACCURATE results)
-    s = dt - sq.C @ zt
-    err = jnp.max(jnp.where(is_eq, jnp.abs(s), jnp.maximum(-s, 0.0)), initial=0.0)
-    err = jnp.maximum(err, jnp.max(jnp.where(~is_eq & (w > 0), jnp.abs(s), 0.0), initial=0.0))
+    err = _pivot.scaled_kkt_error(dt - sq.C @ zt, w, is_eq)
     return zt, w, err
 
 
@@ -388,10 +386,7 @@ def face_solve(sq: ScaledQP, w, passes: int = 4):
                               (a0, jnp.zeros_like(sq.qt), jnp.zeros_like(w)))
     neg = jnp.max(jnp.where(is_eq, 0.0, -wa), initial=0.0)
     wa = jnp.where(is_eq, wa, jnp.maximum(wa, 0.0))
-    s = dt - sq.C @ zt
-    err = jnp.max(jnp.where(is_eq, jnp.abs(s), jnp.maximum(-s, 0.0)), initial=0.0)
-    err = jnp.maximum(err, jnp.max(jnp.where(~is_eq & (wa > 0), jnp.abs(s), 0.0), initial=0.0))
-    err = jnp.maximum(err, neg)
+    err = jnp.maximum(_pivot.scaled_kkt_error(dt - sq.C @ zt, wa, is_eq), neg)
     ok = jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(wa))
     return zt, wa, jnp.where(ok, err, jnp.inf)
 

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["PivotResult", "principal_pivoting", "tableau_polish"]
+__all__ = ["PivotResult", "principal_pivoting", "scaled_kkt_error", "tableau_polish"]
 
 
 class PivotResult(NamedTuple):
@@ -78,6 +78,10 @@ class _State(NamedTuple):
     it: jax.Array  # pivots chosen by the rule (active-set changes)
     total: jax.Array  # all pivots, forced ones included
     broken: jax.Array
+    # the next pivot, chosen once per step (the loop condition and the body both need it)
+    kk: jax.Array  # its index
+    act: jax.Array  # some pivot is due
+    by_force: jax.Array  # it is a forced (warm-start / equality) pivot
 
 
 def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
@@ -99,26 +103,25 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
     forced = is_eq | W0
     tiny = 0.1 * eps
 
-    def select(st: _State):
-        rem = forced & ~st.tried
+    def select(v, basis, tried, it):
+        """``(kk, act, by_force)`` of the next pivot."""
+        rem = forced & ~tried
         any_rem = jnp.any(rem)
         # A basic free multiplier never leaves the basis; its value has no sign constraint.
-        cand = jnp.where(is_eq & st.basis, jnp.inf, st.v)
+        cand = jnp.where(is_eq & basis, jnp.inf, v)
         infeasible = cand < -tol
         # Most negative first (few pivots); after k rule pivots, Murty's least-index rule,
         # which cannot cycle on a P-matrix (rounding can make the first rule cycle).
-        kn = jnp.where(st.it < k, jnp.argmin(cand), jnp.argmax(infeasible))
+        kn = jnp.where(it < k, jnp.argmin(cand), jnp.argmax(infeasible))
         kk = jnp.where(any_rem, jnp.argmax(rem), kn)
-        act = any_rem | jnp.any(infeasible)
-        return kk, act, any_rem
+        return kk, any_rem | jnp.any(infeasible), any_rem
 
     def cond(st: _State):
-        _, act, by_force = select(st)
-        return act & ~st.broken & (by_force | (st.it < max_pivots)) & (st.total < max_pivots + k)
+        return (st.act & ~st.broken & (st.by_force | (st.it < max_pivots))
+                & (st.total < max_pivots + k))
 
     def body(st: _State) -> _State:
-        kk, _, by_force = select(st)
-        eb = iota == kk
+        eb = iota == st.kk
         e = eb.astype(dtype)
         # one-hot contractions instead of dynamic indexing: elementwise under vmap
         col = jnp.sum(st.T * e[None, :], axis=1)
@@ -132,19 +135,33 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
         rho = jnp.where(eb, -ip, sgn * col * ip)
         T = jnp.where(eb[None, :], -e[:, None], st.T) - u[:, None] * rho[None, :]
         v = jnp.where(eb, -vk * ip, st.v - col * (vk * ip))
-        return _State(T=T, v=v, basis=st.basis ^ eb, tried=st.tried | (eb & forced),
-                      it=st.it + (~by_force).astype(jnp.int32), total=st.total + 1,
-                      broken=~ok)
+        basis = st.basis ^ eb
+        tried = st.tried | (eb & forced)
+        it = st.it + (~st.by_force).astype(jnp.int32)
+        return _State(T, v, basis, tried, it, st.total + 1, ~ok, *select(v, basis, tried, it))
 
-    st0 = _State(T=T0, v=c, basis=jnp.zeros((k,), bool), tried=jnp.zeros((k,), bool),
-                 it=jnp.zeros((), jnp.int32), total=jnp.zeros((), jnp.int32),
-                 broken=jnp.zeros((), bool))
+    basis0 = jnp.zeros((k,), bool)
+    it0 = jnp.zeros((), jnp.int32)
+    st0 = _State(T0, c, basis0, basis0, it0, it0, jnp.zeros((), bool),
+                 *select(c, basis0, basis0, it0))
     st = lax.while_loop(cond, body, st0)
-    _, act, _ = select(st)
-    done = ~act & ~st.broken & jnp.all(jnp.isfinite(st.v))
+    done = ~st.act & ~st.broken & jnp.all(jnp.isfinite(st.v))
     w = jnp.where(st.basis, st.v, 0.0)
     w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
     return PivotResult(w=w, basis=st.basis, T=st.T, iterations=st.it, done=done)
+
+
+def scaled_kkt_error(s, w, is_eq):
+    """``max(primal infeasibility, |s_i| on positive multipliers)`` in scaled units.
+
+    Args:
+        s: ``(k,)`` slacks ``d~ - C~ z~``. w: ``(k,)`` multipliers. is_eq: ``(k,)`` bool
+            (equality rows: ``|s_i|`` counts as infeasibility). Stationarity is not
+            measured: every caller builds ``z~ = -(q~ + C~'w)``.
+    """
+    err = jnp.max(jnp.where(is_eq, jnp.abs(s), jnp.maximum(-s, 0.0)), initial=0.0)
+    return jnp.maximum(err, jnp.max(jnp.where(~is_eq & (w > 0), jnp.abs(s), 0.0),
+                                    initial=0.0))
 
 
 def tableau_polish(C, qt, dt, is_eq, pr: PivotResult, steps: int = 1):
@@ -168,10 +185,8 @@ def tableau_polish(C, qt, dt, is_eq, pr: PivotResult, steps: int = 1):
 
     def kkt_error(zt, w):
         s = dt - C @ zt
-        err = jnp.max(jnp.where(is_eq, jnp.abs(s), jnp.maximum(-s, 0.0)), initial=0.0)
-        err = jnp.maximum(err, jnp.max(jnp.where(~is_eq & (w > 0), jnp.abs(s), 0.0),
-                                       initial=0.0))
-        return jnp.maximum(err, jnp.max(jnp.where(is_eq, 0.0, -w), initial=0.0)), s
+        neg = jnp.max(jnp.where(is_eq, 0.0, -w), initial=0.0)
+        return jnp.maximum(scaled_kkt_error(s, w, is_eq), neg), s
 
     w = pr.w
     zt = -(qt + C.T @ w)
