@@ -1,12 +1,16 @@
 """solve_qp (active set) against DAQP/quadprog, statuses, validation, jit/vmap/loop agreement."""
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from prioqp_jax import QPSolution, QPStatus, solve_qp
+from prioqp_jax.qp import cold_start
 from prioqp_jax.qp.problems import (
+    QPBatch,
     compare_to_reference,
     controller_family,
     dense_family,
@@ -225,3 +229,21 @@ def test_cold_start_init_equals_cold_and_scan_carry():
     hs = 1e-3 * jnp.asarray(rng.normal(size=(5,) + h.shape)) * (h != 0)
     _, its = jax.jit(lambda hs: jax.lax.scan(step, cold_start(q.shape[0], h.shape[0]), hs))(hs)
     assert int(its[0]) >= 1 and np.all(np.asarray(its[1:]) <= 2)
+
+
+def test_montecarlo_degenerate_vertices_vs_daqp():
+    """25 QPs from the 10,000-team Monte-Carlo (teams 5145, 7105, 8057 at seed 0) that used
+    to come back INACCURATE: vertices with 16 active rows in 16 dimensions, one or two more
+    rows through nearly the same point, multipliers up to 1.7e5. They need the face
+    exchange of `face_solve` (dual simplex ratio test); the fast path cannot certify them."""
+    d = np.load(Path(__file__).parent / "data" / "montecarlo_degenerate_vertices.npz")
+    B, m = d["h"].shape
+    init = jax.vmap(lambda y: cold_start(d["q"].shape[1], m, 0, jnp.float64)._replace(
+        y_ineq=y))(jnp.asarray(d["y0"]))
+    sol = jax.jit(jax.vmap(lambda P, q, G, h, init: solve_qp(P, q, G, h, init=init, tol=1e-11)))(
+        *(jnp.asarray(d[k]) for k in "PqGh"), init)
+    assert np.all(np.asarray(sol.status) == QPStatus.SOLVED), np.asarray(sol.status)
+    batch = QPBatch(d["P"], d["q"], d["G"], d["h"], np.zeros((B, 0, d["q"].shape[1])),
+                    np.zeros((B, 0)))
+    r = compare_to_reference(batch, sol.z, sol.status, tol=1e-12)
+    assert r["agree"] == B, r

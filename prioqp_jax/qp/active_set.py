@@ -315,22 +315,27 @@ def polish(sq: ScaledQP, w, eps, steps=3):
     return zt, w, err
 
 
-def _face_qr(C, qt, dt, a):
-    """Face point and multipliers from a Gram-Schmidt QR of the face rows ``C[a]``.
+class _FaceQR(NamedTuple):
+    """QR ``C_a = R Q`` of face rows (see :func:`_face_qr`); ``(k, n)``, ``(k, k)``, ``(k,)``."""
 
-    Classical Gram-Schmidt with one reorthogonalization (as accurate as Householder here)
-    gives ``C_a = R Q`` with orthonormal rows ``Q`` (rows dependent on earlier ones are
-    skipped). The face minimizer ``z~ = -q~ + Q' alpha`` solves ``R alpha = d~_a + C_a q~``
-    by forward substitution, the multipliers ``R' w = -alpha`` by back substitution (zero
-    on skipped rows). No LAPACK: batched LAPACK on tiny matrices is slow, and its
-    ``lstsq`` deadlocked inside a two-device sharded program.
+    Q: jax.Array  # orthonormal rows (zero on rows not taken)
+    R: jax.Array  # R[i, j]: coefficient of Q[j] in C[i] (j taken before i)
+    taken: jax.Array  # bool: row in the face and independent of the rows before it
+
+
+def _face_qr(C, a) -> _FaceQR:
+    """Gram-Schmidt QR of the face rows ``C[a]``, in index order.
+
+    Classical Gram-Schmidt with one reorthogonalization (as accurate as Householder here);
+    a row dependent on earlier face rows is not taken (its multiplier will be 0). No
+    LAPACK: batched LAPACK on tiny matrices is slow, and its ``lstsq`` deadlocked inside a
+    two-device sharded program.
     """
     k, n = C.shape
     dtype = C.dtype
-    Cq = C @ qt
 
     def gram_schmidt(i, st):
-        Q, R, ind = st
+        Q, R, taken = st
         ci = C[i]
         coef = Q @ ci
         v = ci - Q.T @ coef
@@ -338,57 +343,104 @@ def _face_qr(C, qt, dt, a):
         v = v - Q.T @ c2
         coef = coef + c2
         nrm = jnp.sqrt(jnp.sum(v * v))
-        ok = a[i] & (nrm > 1e-10 * jnp.sqrt(jnp.sum(ci * ci)))
+        ok = a[i] & (nrm > _DEPENDENT * jnp.sqrt(jnp.sum(ci * ci)))
         Q = Q.at[i].set(jnp.where(ok, v / jnp.where(ok, nrm, 1.0), 0.0))
         R = R.at[i].set(jnp.where(a[i], coef, 0.0)).at[i, i].set(jnp.where(ok, nrm, 0.0))
-        return Q, R, ind.at[i].set(ok)
+        return Q, R, taken.at[i].set(ok)
 
-    Q, R, ind = lax.fori_loop(0, k, gram_schmidt, (jnp.zeros((k, n), dtype),
-                                                   jnp.zeros((k, k), dtype),
-                                                   jnp.zeros((k,), bool)))
-    piv = jnp.where(ind, jnp.diagonal(R), 1.0)
+    init = (jnp.zeros((k, n), dtype), jnp.zeros((k, k), dtype), jnp.zeros((k,), bool))
+    return _FaceQR(*lax.fori_loop(0, k, gram_schmidt, init))
 
-    def forward(i, al):  # R[i, j >= i] holds no earlier coefficient: al[i] is still 0
-        return al.at[i].set(jnp.where(ind[i], (dt[i] + Cq[i] - R[i] @ al) / piv[i], 0.0))
 
-    alpha = lax.fori_loop(0, k, forward, jnp.zeros((k,), dtype))
+# A row whose component orthogonal to earlier face rows is below this fraction of its norm
+# counts as dependent on them.
+_DEPENDENT = 1e-10
 
-    def backward(t, w):
+
+def _face_forward(f: _FaceQR, r):
+    """``alpha`` with ``R alpha = r`` on the taken rows (0 elsewhere)."""
+    piv = jnp.where(f.taken, jnp.diagonal(f.R), 1.0)
+
+    def step(i, al):  # R[i] only holds coefficients of rows before i
+        return al.at[i].set(jnp.where(f.taken[i], (r[i] - f.R[i] @ al) / piv[i], 0.0))
+
+    return lax.fori_loop(0, r.shape[0], step, jnp.zeros_like(r))
+
+
+def _face_backward(f: _FaceQR, r):
+    """``w`` with ``R' w = r`` on the taken rows (0 elsewhere)."""
+    k = r.shape[0]
+    piv = jnp.where(f.taken, jnp.diagonal(f.R), 1.0)
+
+    def step(t, w):  # rows after j are already done
         j = k - 1 - t
-        return w.at[j].set(jnp.where(ind[j], (-alpha[j] - R[:, j] @ w) / piv[j], 0.0))
+        return w.at[j].set(jnp.where(f.taken[j], (r[j] - f.R[:, j] @ w) / piv[j], 0.0))
 
-    w = lax.fori_loop(0, k, backward, jnp.zeros((k,), dtype))
-    return Q.T @ alpha - qt, w
+    return lax.fori_loop(0, k, step, jnp.zeros_like(r))
 
 
-def face_solve(sq: ScaledQP, w, passes: int = 4):
+def face_solve(sq: ScaledQP, w, passes: int = 8):
     """Refine the final face in the primal, at the condition number of the active rows.
 
     :func:`polish` works through ``H = C~C~'``, whose condition number is that of the
     rows squared: with huge multipliers on nearly dependent rows (lower slacks ~ 1/l^levels)
     it stalls at errors of 1e-6 although DAQP/quadprog solve the problem to 1e-15. Here the
-    face point comes from a QR of the face rows (:func:`_face_qr`); when a multiplier comes
-    out negative (a degenerate face with more rows than needed), the most negative row
-    leaves the face and the QR is redone, ``passes`` times at most. Returns
-    ``(z~, w, err)`` as :func:`polish`.
+    face point comes from a QR of the face rows (:func:`_face_qr`): ``z~ = -q~ + Q' alpha``
+    with ``R alpha = d~_a + C_a q~``, multipliers ``R' w = -alpha``. The face is then
+    repaired as in a primal-dual active-set method, one change per pass:
+
+    * a negative multiplier: the most negative row leaves;
+    * otherwise a violated row ``j`` (the dual loop's test allows violations of
+      ``ulp |w|``, which matter when ``|w|`` is huge) enters; if it depends on the face
+      rows, ``C_j = beta' C_a`` (a vertex: in Monte-Carlo rollouts 16 rows in 16
+      dimensions, with more rows through nearly the same point), it replaces the row
+      ``i = argmin {w_i / beta_i : beta_i > 0}`` (the dual simplex ratio test), which keeps
+      the multipliers nonnegative.
+
+    At most ``passes`` QRs; the best point is kept. Returns ``(z~, w, err)`` as :func:`polish`.
     """
     is_eq = sq.is_eq
+    k = w.shape[0]
+    C = sq.C
     dt = sq.c - sq.Cq
+    Cq = C @ sq.qt
+    idx = jnp.arange(k)
+
     def one_pass(_, carry):
-        a, _, _ = carry
-        zt, wa = _face_qr(sq.C, sq.qt, dt, a)
-        cand = jnp.where(is_eq | ~a, jnp.inf, wa)
-        drop = (jnp.arange(a.shape[0]) == jnp.argmin(cand)) & (jnp.min(cand) < 0)
-        return a & ~drop, zt, wa
+        a, best = carry
+        f = _face_qr(C, a)
+        alpha = _face_forward(f, dt + Cq)
+        zt = f.Q.T @ alpha - sq.qt
+        wa = _face_backward(f, -alpha)
+        s = dt - C @ zt
+        neg = jnp.max(jnp.where(is_eq, 0.0, -wa), initial=0.0)
+        err = jnp.maximum(_pivot.scaled_kkt_error(s, wa, is_eq), neg)
+        err = jnp.where(jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(wa)), err, jnp.inf)
+        keep = err < best[2]
+        best = (jnp.where(keep, zt, best[0]), jnp.where(keep, wa, best[1]),
+                jnp.minimum(err, best[2]))
+        # (rows not taken carry no multiplier and leave the face: the face stays independent)
+        cand = jnp.where(is_eq | ~f.taken, jnp.inf, wa)
+        drop = (idx == jnp.argmin(cand)) & (jnp.min(cand) < 0)
+        viol = jnp.where(f.taken, 0.0, -s)
+        j = jnp.argmax(viol)
+        enter = (jnp.max(viol) > 0) & ~jnp.any(drop)
+        cj = C[j]
+        coef = f.Q @ cj
+        dependent = (jnp.sqrt(jnp.sum(jnp.square(cj - f.Q.T @ coef)))
+                     <= _DEPENDENT * jnp.sqrt(jnp.sum(cj * cj)))
+        beta = _face_backward(f, coef)
+        ratio = jnp.where(f.taken & ~is_eq & (beta > 0), wa / jnp.where(beta > 0, beta, 1.0),
+                          jnp.inf)
+        leave = (idx == jnp.argmin(ratio)) & enter & dependent & jnp.isfinite(jnp.min(ratio))
+        a = f.taken & ~drop & ~leave | (enter & (idx == j))
+        return a, best
 
     a0 = is_eq | (w > 0)
-    _, zt, wa = lax.fori_loop(0, passes, one_pass,
-                              (a0, jnp.zeros_like(sq.qt), jnp.zeros_like(w)))
-    neg = jnp.max(jnp.where(is_eq, 0.0, -wa), initial=0.0)
-    wa = jnp.where(is_eq, wa, jnp.maximum(wa, 0.0))
-    err = jnp.maximum(_pivot.scaled_kkt_error(dt - sq.C @ zt, wa, is_eq), neg)
-    ok = jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(wa))
-    return zt, wa, jnp.where(ok, err, jnp.inf)
+    inf = jnp.asarray(jnp.inf, dt.dtype)
+    _, (zt, wa, err) = lax.fori_loop(
+        0, passes, one_pass, (a0, (jnp.zeros_like(sq.qt), jnp.zeros_like(w), inf)))
+    return zt, jnp.where(is_eq, wa, jnp.maximum(wa, 0.0)), err
 
 
 def _refine_face(sq: ScaledQP, w, eps):
