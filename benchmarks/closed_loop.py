@@ -40,7 +40,13 @@ from prioqp_jax.controller import ControllerConfig, build_qp  # noqa: E402
 from prioqp_jax.dynamics import single_integrator_team  # noqa: E402
 from prioqp_jax.priority import constant_schedule  # noqa: E402
 from prioqp_jax.scenarios import HexagonSettings, hexagon_problem  # noqa: E402
-from prioqp_jax.simulate import Scenario, SimConfig, _simulate  # noqa: E402
+from prioqp_jax.simulate import (  # noqa: E402
+    Scenario,
+    SimConfig,
+    _simulate,
+    share_common_leaves,
+    team_view,
+)
 
 DT = 0.01
 
@@ -51,12 +57,14 @@ def cast(tree, dtype):
         tree)
 
 
-def hexagon_batch(B: int, dtype, key) -> tuple[Scenario, SimConfig]:
+def hexagon_batch(B: int, dtype, key) -> tuple[Scenario, Scenario, ControllerConfig]:
+    """B hexagon teams (perturbed starts), networks stored once: (batch, in_axes, controller)."""
     scenario, config = hexagon_problem(HexagonSettings(value_functions="learned"))
     scenario = cast(scenario, dtype)
     batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), scenario)
     x0 = scenario.x0 + 0.3 * jax.random.normal(key, (B, scenario.x0.shape[0]), dtype)
-    return batch.replace(x0=x0), config.controller
+    # the networks (the same for every team) are stored once: see share_common_leaves
+    return (*share_common_leaves(batch.replace(x0=x0)), config.controller)
 
 
 def scaling_batch(N: int, M: int, B: int, dtype, key):
@@ -72,17 +80,18 @@ def scaling_batch(N: int, M: int, B: int, dtype, key):
     scen = cast(Scenario(x0=x0, tasks=tasks, schedule=schedule, kappa=jnp.asarray(10.0)), dtype)
     batch = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), scen)
     ctrl = ControllerConfig(dynamics=single_integrator_team(N), speed_limit=0.5, rate_limit=0.5)
-    return batch, ctrl
+    return (*share_common_leaves(batch), ctrl)
 
 
-def rollout_fn(controller: ControllerConfig, steps: int, solver: str):
-    """A jitted batched rollout returning final states and the failed-step count."""
+def rollout_fn(controller: ControllerConfig, steps: int, solver: str, in_axes=0):
+    """A jitted batched rollout returning final states and the failed-step count
+    (``in_axes``: which scenario leaves are batched, from `share_common_leaves`)."""
     if solver in ("ours", "ours+osqp"):
         ctrl = controller if solver == "ours" else replace(controller, solver_method="osqp")
         cfg = SimConfig(controller=ctrl, dt=DT, num_steps=steps, record_every=steps)
 
         def run(s):
-            tr = jax.vmap(lambda one: _simulate(one, cfg))(s)
+            tr = jax.vmap(lambda one: _simulate(one, cfg), in_axes=(in_axes,))(s)
             return tr.x[:, -1], jnp.sum(tr.failed_steps)
 
         return jax.jit(run)
@@ -103,7 +112,7 @@ def rollout_fn(controller: ControllerConfig, steps: int, solver: str):
             return x, jnp.sum(bad)
 
         def run(s):
-            x, bad = jax.vmap(one)(s)
+            x, bad = jax.vmap(one, in_axes=(in_axes,))(s)
             return x, jnp.sum(bad)
 
         return jax.jit(run)
@@ -207,16 +216,15 @@ def main(argv=None) -> int:
     results = {"info": info, "runs": [], "scaling": [], "agreement": {}}
 
     # -- agreement before timing (float64, batch 4, and the numpy loop on team 0)
-    scen, ctrl = hexagon_batch(4, jnp.float64, key)
-    ref, bad = rollout_fn(ctrl, steps, "ours")(scen)
+    scen, axes, ctrl = hexagon_batch(4, jnp.float64, key)
+    ref, bad = rollout_fn(ctrl, steps, "ours", axes)(scen)
     assert int(bad) == 0, "our pipeline reported failed steps"
     for peer in [p for p in ("ours+osqp", "ours+qpax") if p in solvers]:
-        x, pbad = rollout_fn(ctrl, steps, peer)(scen)
+        x, pbad = rollout_fn(ctrl, steps, peer, axes)(scen)
         diff = float(jnp.max(jnp.abs(x - ref)))
         results["agreement"][peer] = {"max_abs_state_diff": diff, "failed_steps": int(pbad),
                                       "agrees": diff < 1e-3}
-    one = jax.tree_util.tree_map(lambda a: a[0], scen)
-    x_np, _ = numpy_osqp_loop(one, ctrl, steps)
+    x_np, _ = numpy_osqp_loop(team_view(scen, axes), ctrl, steps)
     diff = float(np.max(np.abs(x_np - np.asarray(ref[0]))))
     results["agreement"]["numpy+osqp"] = {"max_abs_state_diff": diff, "agrees": diff < 1e-3}
     # A peer that disagrees (or reports failed steps) is still timed, but flagged here and
@@ -242,12 +250,13 @@ def main(argv=None) -> int:
     for dname, dtype in [d for d in (("float32", jnp.float32), ("float64", jnp.float64))
                          if d[0] in dtypes]:
         for B in batches:
-            scen, ctrl = hexagon_batch(B, dtype, key)
+            scen, axes, ctrl = hexagon_batch(B, dtype, key)
             for solver in [v for v in ("ours", "ours+osqp", "ours+qpax") if v in solvers]:
                 if solver != "ours" and B not in peer_batches:
                     continue
                 try:
-                    (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, solver), scen, reps)
+                    (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, solver, axes),
+                                                   scen, reps)
                 except Exception as e:  # a peer that cannot run this case: say why, go on
                     msg = f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"
                     results["runs"].append({"solver": solver, "dtype": dname, "batch": B,
@@ -256,15 +265,15 @@ def main(argv=None) -> int:
                     continue
                 record(solver, dname, B, c, r, fl, int(bad))
         if "numpy+osqp" in solvers:
-            scen, ctrl = hexagon_batch(1, dtype, key)
-            _, wall = numpy_osqp_loop(jax.tree_util.tree_map(lambda a: a[0], scen), ctrl, steps)
+            scen, axes, ctrl = hexagon_batch(1, dtype, key)
+            _, wall = numpy_osqp_loop(team_view(scen, axes), ctrl, steps)
             record("numpy+osqp", dname, 1, 0.0, wall, None, 0)
 
     Bs = args.scaling_batch or (64 if quick else 1024)
     for N in ns:
         for M in ms:
-            scen, ctrl = scaling_batch(N, M, Bs, jnp.float32, key)
-            (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, "ours"), scen, reps)
+            scen, axes, ctrl = scaling_batch(N, M, Bs, jnp.float32, key)
+            (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, "ours", axes), scen, reps)
             row = {"N": N, "M": M, "batch": Bs, "compile_s": c, "team_steps_per_s":
                    Bs * steps / r, "failed": int(bad)}
             results["scaling"].append(row)

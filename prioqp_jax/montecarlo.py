@@ -43,7 +43,7 @@ from prioqp_jax.controller import ControllerConfig
 from prioqp_jax.dynamics import single_integrator_team
 from prioqp_jax.priority import PrioritySchedule, priority_selectors
 from prioqp_jax.scenarios import NUM_ROBOTS, hexagon_tasks
-from prioqp_jax.simulate import Scenario, SimConfig
+from prioqp_jax.simulate import Scenario, SimConfig, batched_leaves
 from prioqp_jax.tasks import hexagon_weights, worst_edge_error
 
 NUM_TASKS = 4
@@ -216,8 +216,17 @@ def draw_teams(settings: MonteCarloSettings, key: jax.Array) -> TeamDraw:
                     kappa=np.asarray(kappa), l=np.asarray(l))
 
 
-def build_scenarios(draw: TeamDraw, settings: MonteCarloSettings, idx: np.ndarray) -> Scenario:
-    """A batched `Scenario` of the teams `idx` of `draw`, in `settings.dtype`."""
+def build_shared_scenarios(draw: TeamDraw, settings: MonteCarloSettings,
+                           idx: np.ndarray) -> tuple[Scenario, Scenario]:
+    """The teams `idx` of `draw` as a batch whose task networks are stored once.
+
+    Returns:
+        ``(scenarios, in_axes)`` in `settings.dtype`: x0, goals, schedule and kappa carry a
+        leading axis ``len(idx)``; everything else in the tasks (network weights, the
+        formation's W) is the same for every team, stored once and marked None in
+        ``in_axes`` (for `simulate_batch` / `prioqp_jax.distributed`; see
+        `prioqp_jax.simulate.share_common_leaves` for why).
+    """
     dtype = jnp.dtype(settings.dtype)
     upper, lower = stack_tables(ordered_partitions())
     template = hexagon_tasks(draw["goals"][0], settings.value_functions)
@@ -227,11 +236,13 @@ def build_scenarios(draw: TeamDraw, settings: MonteCarloSettings, idx: np.ndarra
         a = jnp.asarray(a)
         return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
 
-    tasks = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(cast(a), (B,) + jnp.shape(a)),
-                                   template)
+    tasks = jax.tree_util.tree_map(cast, template)
+    task_axes = jax.tree_util.tree_map(lambda _: None, tasks)
     goals = jnp.asarray(draw["goals"][idx], dtype)
     tasks = (tasks[0],) + tuple(
         t.replace(params={**t.params, "goal": goals[:, j]}) for j, t in enumerate(tasks[1:]))
+    task_axes = (task_axes[0],) + tuple(
+        t.replace(params={**t.params, "goal": 0}) for t in task_axes[1:])
     s = draw["stack"][idx]
     schedule = PrioritySchedule(
         start_times=jnp.zeros((B, 1), dtype),
@@ -240,8 +251,23 @@ def build_scenarios(draw: TeamDraw, settings: MonteCarloSettings, idx: np.ndarra
         task_mask=jnp.ones((B, 1, NUM_TASKS), dtype),
         l=jnp.asarray(draw["l"][idx], dtype),
     )
-    return Scenario(x0=jnp.asarray(draw["x0"][idx], dtype), tasks=tasks, schedule=schedule,
+    scen = Scenario(x0=jnp.asarray(draw["x0"][idx], dtype), tasks=tasks, schedule=schedule,
                     kappa=jnp.asarray(draw["kappa"][idx], dtype))
+    in_axes = Scenario(x0=0, tasks=task_axes, schedule=jax.tree_util.tree_map(lambda _: 0,
+                                                                              schedule),
+                       kappa=0)
+    return scen, in_axes
+
+
+def build_scenarios(draw: TeamDraw, settings: MonteCarloSettings, idx: np.ndarray) -> Scenario:
+    """A batched `Scenario` of the teams `idx` of `draw`, in `settings.dtype` (every leaf
+    with a leading axis ``len(idx)``; `build_shared_scenarios` stores the networks once)."""
+    scen, in_axes = build_shared_scenarios(draw, settings, idx)
+    B = len(idx)
+    leaves, treedef = jax.tree_util.tree_flatten(scen)
+    flags = batched_leaves(scen, in_axes)
+    return treedef.unflatten([a if b else jnp.broadcast_to(a, (B,) + jnp.shape(a))
+                              for a, b in zip(leaves, flags, strict=True)])
 
 
 def _task_errors(x: np.ndarray, goals: np.ndarray) -> np.ndarray:
@@ -276,10 +302,11 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
     N = int(settings.teams)
     chunk = min(int(settings.chunk), N)
     chunk += -chunk % mesh.size
-    fn = sharded_simulator(config, mesh)
+    first, in_axes = build_shared_scenarios(draw, settings, np.arange(chunk) % N)
+    fn = sharded_simulator(config, mesh, in_axes)
 
     t0 = time.perf_counter()
-    first = shard_teams(build_scenarios(draw, settings, np.arange(chunk) % N), mesh)
+    first = shard_teams(first, mesh, in_axes)
     compiled = fn.lower(first).compile()
     compile_s = time.perf_counter() - t0
 
@@ -294,7 +321,7 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
         idx = np.arange(start, start + chunk)
         real = idx < N
         idx = np.where(real, idx, 0)  # pad the last chunk with team 0, dropped below
-        scen = shard_teams(build_scenarios(draw, settings, idx), mesh)
+        scen = shard_teams(build_shared_scenarios(draw, settings, idx)[0], mesh, in_axes)
         t0 = time.perf_counter()
         traj = jax.block_until_ready(compiled(scen))
         wall_s += time.perf_counter() - t0

@@ -20,6 +20,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from prioqp_jax.controller import ControllerConfig, prioritized_control
@@ -222,27 +223,105 @@ def _simulate(scenario: Scenario, config: SimConfig) -> Trajectory:
 _simulate_jit = jax.jit(_simulate, static_argnames="config")
 
 
-def simulate_batch(scenarios: Scenario, config: SimConfig) -> Trajectory:
-    """`simulate` vmapped over a batch of scenarios (leading axis on every leaf).
+def batched_leaves(tree, in_axes=0) -> list:
+    """Per leaf of `tree` (in `jax.tree_util.tree_leaves` order): does it carry the team axis?
+
+    Args:
+        tree: a batched pytree (e.g. a `Scenario`).
+        in_axes: 0 (every leaf batched) or a pytree of `tree`'s structure with 0 or None
+            leaves, as returned by `share_common_leaves` (None: one copy for all teams).
+    """
+    treedef = jax.tree_util.tree_structure(tree)
+    if isinstance(in_axes, int) and in_axes == 0:
+        return [True] * treedef.num_leaves
+    try:
+        axes = treedef.flatten_up_to(in_axes)
+    except (ValueError, TypeError):
+        axes = [1]  # not of the tree's structure
+    if any(a not in (0, None) or a is False for a in axes):
+        raise ValueError("in_axes must be 0 or a pytree like the scenarios with 0 / None "
+                         "leaves (see share_common_leaves)")
+    return [a == 0 for a in axes]
+
+
+def share_common_leaves(scenarios: Scenario) -> tuple[Scenario, Scenario]:
+    """Keep one copy of every leaf that is the same for all teams.
+
+    A batch built by broadcasting one template (the Monte-Carlo study's teams, the
+    closed-loop benchmark's) carries a copy of every value network per team; under `vmap` each network layer
+    then becomes a batched matrix-vector product that reads its weights once per team
+    (memory-bound) instead of one matrix-matrix product. With the shared leaves unbatched,
+    `simulate_batch(..., in_axes=in_axes)` computes the same rollout (up to rounding: the
+    products are grouped differently) faster: 1.5-1.8x for the hexagon scenario with learned networks, batch
+    4,096 (`benchmarks/closed_loop.py`).
+
+    Args:
+        scenarios: a batched `Scenario` with concrete (not traced) leaves.
+
+    Returns:
+        ``(scenarios, in_axes)``: the scenarios with every team-invariant leaf replaced by
+        its first team's value, and the matching `vmap` in_axes tree (0 or None per leaf).
+        ``x0`` always stays batched.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(scenarios)
+    if any(isinstance(a, jax.core.Tracer) for a in leaves):
+        raise ValueError("share_common_leaves needs concrete scenarios (call it outside jit)")
+    x0_leaf = jax.tree_util.tree_leaves(scenarios.x0)[0]
+    out, axes = [], []
+    for a in leaves:
+        arr = np.asarray(a)
+        same = (a is not x0_leaf and arr.ndim >= 1 and arr.shape[0] >= 1
+                and bool(np.all(arr == arr[:1])))
+        out.append(jnp.asarray(a)[0] if same else a)
+        axes.append(None if same else 0)
+    return treedef.unflatten(out), treedef.unflatten(axes)
+
+
+def team_view(scenarios: Scenario, in_axes=0) -> Scenario:
+    """The first team of a batch (batched leaves indexed at 0, shared leaves as they are)."""
+    flags = batched_leaves(scenarios, in_axes)
+    leaves, treedef = jax.tree_util.tree_flatten(scenarios)
+    return treedef.unflatten([a[0] if b else a for a, b in zip(leaves, flags, strict=True)])
+
+
+def simulate_batch(scenarios: Scenario, config: SimConfig, in_axes=0) -> Trajectory:
+    """`simulate` vmapped over a batch of scenarios.
 
     Args:
         scenarios: a `Scenario` whose leaves carry a leading batch axis B (stack single
-            scenarios with `stack_scenarios`).
+            scenarios with `stack_scenarios`), except those that `in_axes` marks shared.
         config: static rollout settings, shared by the batch.
+        in_axes: 0 (every leaf batched) or the tree from `share_common_leaves`.
 
     Returns:
         `Trajectory` with a leading axis B on every field.
 
     Raises:
-        ValueError: if the scenarios do not fit the config (see `check_scenario`).
+        ValueError: if the scenarios do not fit the config (see `check_scenario`), or the
+            batched leaves do not share one batch size.
     """
-    check_scenario(scenarios, config, batched=True)
-    return _simulate_batch_jit(scenarios, config)
+    if not isinstance(scenarios, Scenario):
+        raise ValueError(f"scenarios must be a Scenario, got {type(scenarios).__name__}")
+    n = config.controller.dynamics.state_dim if isinstance(config, SimConfig) else None
+    if jnp.ndim(scenarios.x0) != 2 or jnp.shape(scenarios.x0)[1] != n:
+        raise ValueError(f"scenarios.x0 must have shape (B, n) with n = {n}, got "
+                         f"{jnp.shape(scenarios.x0)}")
+    flags = batched_leaves(scenarios, in_axes)
+    leaves = jax.tree_util.tree_leaves(scenarios)
+    sizes = {jnp.shape(a)[0] if jnp.ndim(a) else None for a, b in zip(leaves, flags) if b}
+    if len(sizes) != 1 or None in sizes or 0 in sizes:
+        raise ValueError(f"every batched leaf of scenarios must share one leading batch "
+                         f"axis B >= 1, got sizes {sizes}")
+    check_scenario(team_view(scenarios, in_axes), config)
+    return _simulate_batch_jit(scenarios, config, tuple(flags))
 
 
-@partial(jax.jit, static_argnames="config")
-def _simulate_batch_jit(scenarios: Scenario, config: SimConfig) -> Trajectory:
-    return jax.vmap(lambda s: _simulate(s, config))(scenarios)
+@partial(jax.jit, static_argnames=("config", "batched"))
+def _simulate_batch_jit(scenarios: Scenario, config: SimConfig, batched: tuple) -> Trajectory:
+    leaves, treedef = jax.tree_util.tree_flatten(scenarios)
+    # (the in_axes tree travels as a tuple of per-leaf flags: hashable, so jit can key on it)
+    in_axes = treedef.unflatten([0 if b else None for b in batched])
+    return jax.vmap(lambda s: _simulate(s, config), in_axes=(in_axes,))(scenarios)
 
 
 def stack_scenarios(scenarios) -> Scenario:

@@ -22,7 +22,8 @@ SCRIPT = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     from prioqp_jax.distributed import simulate_sharded
-    from prioqp_jax.montecarlo import MonteCarloSettings, build_scenarios, draw_teams
+    from prioqp_jax.montecarlo import (MonteCarloSettings, build_scenarios,
+                                       build_shared_scenarios, draw_teams)
 
     assert len(jax.devices()) == 2, jax.devices()
     s = MonteCarloSettings(teams=5, value_functions="analytic", dt=0.05, num_steps=20)
@@ -30,6 +31,9 @@ SCRIPT = textwrap.dedent(
     scen = build_scenarios(draw, s, np.arange(5))   # odd batch: exercises the padding
     two = simulate_sharded(scen, s.sim_config())
     one = simulate_sharded(scen, s.sim_config(), devices=jax.devices()[:1])
+    # networks stored once (replicated), the rest split: same teams, rounding apart
+    shared, in_axes = build_shared_scenarios(draw, s, np.arange(5))
+    two_shared = simulate_sharded(shared, s.sim_config(), in_axes=in_axes)
     print(json.dumps({
         "devices_two": len(two.x.sharding.device_set),
         "devices_one": len(one.x.sharding.device_set),
@@ -37,6 +41,8 @@ SCRIPT = textwrap.dedent(
         "max_abs_diff": float(np.max(np.abs(np.asarray(two.x) - np.asarray(one.x)))),
         "max_abs_diff_values": float(np.max(np.abs(np.asarray(two.values)
                                                    - np.asarray(one.values)))),
+        "max_abs_diff_shared": float(np.max(np.abs(np.asarray(two_shared.x)
+                                                   - np.asarray(one.x)))),
         "failed": int(np.asarray(two.failed_steps).sum()),
         "moved": float(np.max(np.abs(np.asarray(two.x[:, -1]) - np.asarray(two.x[:, 0])))),
     }))
@@ -56,6 +62,7 @@ def test_sharded_equals_single_device():
     assert r["failed"] == 0
     assert r["moved"] > 0.1  # the teams really moved, so agreement is not trivial
     assert r["max_abs_diff"] <= 1e-12 and r["max_abs_diff_values"] <= 1e-10
+    assert r["max_abs_diff_shared"] <= 1e-10
 
 
 def test_pad_to_multiple():

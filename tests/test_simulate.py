@@ -15,9 +15,12 @@ from prioqp_jax.simulate import (
     SimConfig,
     _simulate_batch_jit,
     _simulate_jit,
+    batched_leaves,
+    share_common_leaves,
     simulate,
     simulate_batch,
     stack_scenarios,
+    team_view,
 )
 from prioqp_jax.tasks import formation_task, go_to_goal_task, hexagon_weights
 
@@ -112,3 +115,27 @@ def test_bad_scenarios_raise_before_tracing():
     with pytest.raises(ValueError, match="record_every"):
         SimConfig(controller=CONFIG.controller, dt=0.01, num_steps=10, record_every=3)
     assert _simulate_jit._cache_size() == before
+
+
+def test_shared_leaves_give_the_broadcast_batch_result():
+    """Team-invariant leaves (here the formation's W and the stack schedule) stored once:
+    same trajectories as the fully batched batch, and the in_axes tree says which."""
+    scs = [scenario(seed=s, kappa=k) for s, k in [(1, 1.0), (2, 10.0), (3, 100.0)]]
+    full = stack_scenarios(scs)
+    shared, in_axes = share_common_leaves(full)
+    flags = batched_leaves(shared, in_axes)
+    assert in_axes.x0 == 0 and in_axes.kappa == 0  # they differ between teams
+    assert in_axes.tasks[0].params["W"] is None  # one formation for everyone
+    assert not all(flags) and any(flags)
+    assert jnp.shape(shared.tasks[0].params["W"]) == (6, 6)
+    a = simulate_batch(full, CONFIG)
+    b = simulate_batch(shared, CONFIG, in_axes=in_axes)
+    np.testing.assert_allclose(b.x, a.x, atol=1e-12)
+    np.testing.assert_allclose(b.values, a.values, atol=1e-10)
+    assert team_view(shared, in_axes).x0.shape == (12,)
+    with pytest.raises(ValueError, match="in_axes"):
+        simulate_batch(shared, CONFIG, in_axes=(0, None))
+    with pytest.raises(ValueError, match="batch axis"):
+        simulate_batch(shared, CONFIG)  # shared leaves but no in_axes
+    with pytest.raises(ValueError, match="concrete"):
+        jax.jit(lambda s: share_common_leaves(s)[0])(full)

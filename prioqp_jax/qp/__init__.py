@@ -21,6 +21,11 @@ from prioqp_jax.qp.solution import QPSolution, QPStatus, cold_start
 
 __all__ = ["QPSolution", "QPStatus", "cold_start", "solve_qp", "solve_qp_batch", "validate_qp"]
 
+# Under vmap the fast path runs in chunks of this many lanes (`lax.map`), as in
+# `solve_qp_batch`: a vmapped while loop pivots as long as its slowest lane, so one chunk
+# for the whole batch made a 4,096-team closed loop wait for its slowest QP at every step
+# (float64 hexagon rollout: 13k -> 19k team-steps/s with chunks of 32).
+_VMAP_CHUNK = 32
 _METHODS = ("active_set", "osqp")
 
 
@@ -174,7 +179,7 @@ def _solve(P, q, G, h, A, b, y0_ineq, y0_eq, *, method, warm, max_iter, tol):
             args = [x if bat else jnp.broadcast_to(x, (axis_size,) + x.shape)
                     for x, bat in zip(args, in_batched, strict=True)]
             sol = _batched_forward(*args, warm=warm, max_iter=max_iter, tol=tol, eps=eps,
-                                   chunk=axis_size)
+                                   chunk=min(axis_size, _VMAP_CHUNK))
             return sol, jax.tree_util.tree_map(lambda _: True, sol)
 
         fn = _differentiable(forward, eps=eps, act_tol=0.0)
