@@ -379,7 +379,7 @@ def _face_backward(f: _FaceQR, r):
     return lax.fori_loop(0, k, step, jnp.zeros_like(r))
 
 
-def face_solve(sq: ScaledQP, w, passes: int = 8):
+def face_solve(sq: ScaledQP, w, tol, passes: int = 8):
     """Refine the final face in the primal, at the condition number of the active rows.
 
     :func:`polish` works through ``H = C~C~'``, whose condition number is that of the
@@ -397,7 +397,9 @@ def face_solve(sq: ScaledQP, w, passes: int = 8):
       ``i = argmin {w_i / beta_i : beta_i > 0}`` (the dual simplex ratio test), which keeps
       the multipliers nonnegative.
 
-    At most ``passes`` QRs; the best point is kept. Returns ``(z~, w, err)`` as :func:`polish`.
+    It stops once the scaled KKT error is at most ``tol`` or nothing is left to change (most
+    calls: after the first QR), and after ``passes`` QRs at most; the best point is kept.
+    Returns ``(z~, w, err)`` as :func:`polish`.
     """
     is_eq = sq.is_eq
     k = w.shape[0]
@@ -406,8 +408,8 @@ def face_solve(sq: ScaledQP, w, passes: int = 8):
     Cq = C @ sq.qt
     idx = jnp.arange(k)
 
-    def one_pass(_, carry):
-        a, best = carry
+    def one_pass(carry):
+        p, a, best, _ = carry
         f = _face_qr(C, a)
         alpha = _face_forward(f, dt + Cq)
         zt = f.Q.T @ alpha - sq.qt
@@ -434,19 +436,21 @@ def face_solve(sq: ScaledQP, w, passes: int = 8):
                           jnp.inf)
         leave = (idx == jnp.argmin(ratio)) & enter & dependent & jnp.isfinite(jnp.min(ratio))
         a = f.taken & ~drop & ~leave | (enter & (idx == j))
-        return a, best
+        return p + 1, a, best, (best[2] > tol) & (jnp.any(drop) | enter)
 
     a0 = is_eq | (w > 0)
     inf = jnp.asarray(jnp.inf, dt.dtype)
-    _, (zt, wa, err) = lax.fori_loop(
-        0, passes, one_pass, (a0, (jnp.zeros_like(sq.qt), jnp.zeros_like(w), inf)))
+    init = (jnp.zeros((), jnp.int32), a0, (jnp.zeros_like(sq.qt), jnp.zeros_like(w), inf),
+            jnp.ones((), bool))
+    _, _, (zt, wa, err), _ = lax.while_loop(lambda c: c[3] & (c[0] < passes), one_pass, init)
     return zt, jnp.where(is_eq, wa, jnp.maximum(wa, 0.0)), err
 
 
-def _refine_face(sq: ScaledQP, w, eps):
+def _refine_face(sq: ScaledQP, w, eps, tol):
     """The better (smaller scaled KKT error) of :func:`polish` and :func:`face_solve`."""
     zp, wp, ep = polish(sq, w, eps, steps=_POLISH_STEPS)
-    zf, wf, ef = face_solve(sq, wp)
+    # (the QRs only where polish did not reach tol: most safeguarded solves end here)
+    zf, wf, ef = _run_if(ep > tol, lambda: face_solve(sq, wp, tol), (zp, wp, ep))
     better = ef < ep
     return jnp.where(better, zf, zp), jnp.where(better, wf, wp), jnp.minimum(ef, ep)
 
@@ -547,7 +551,7 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
             w, it, conv, infeas = dual_active_set(
                 sq.H, sq.c, sq.Cq, is_eq, w_f, is_eq | (w_f > 0), eps=eps, tol=tol,
                 max_iter=max_iter - pr.iterations, skip=fast)
-            zt, w, perr = _run_if(~fast, lambda: _refine_face(sq, w, eps), (zt_f, w_f, err_f))
+            zt, w, perr = _run_if(~fast, lambda: _refine_face(sq, w, eps, tol), (zt_f, w_f, err_f))
             it = it + pr.iterations
             redo = jnp.zeros((), bool)
         else:
