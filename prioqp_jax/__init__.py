@@ -7,7 +7,8 @@ The public API, re-exported here:
     tasks            Task, formation_task, go_to_goal_task, hexagon_weights
     priorities       priority_matrix, make_schedule, constant_schedule, PrioritySchedule
     controller       ControllerConfig, prioritized_control, build_qp, task_rows, ControlOutput
-    simulation       Scenario, SimConfig, Trajectory, simulate, simulate_batch, stack_scenarios
+    simulation       Scenario, SimConfig, Trajectory, simulate, simulate_batch, stack_scenarios,
+                     share_common_leaves
     learned tasks    learned_go_to_goal_task, learned_formation_task, pretrained_available
 """
 
@@ -47,6 +48,7 @@ from prioqp_jax.simulate import (
     Scenario,
     SimConfig,
     Trajectory,
+    share_common_leaves,
     simulate,
     simulate_batch,
     stack_scenarios,
@@ -78,6 +80,7 @@ __all__ = [
     "pretrained_available",
     "prioritized_control",
     "priority_matrix",
+    "share_common_leaves",
     "simulate",
     "simulate_batch",
     "single_integrator_team",
