@@ -248,12 +248,12 @@ def share_common_leaves(scenarios: Scenario) -> tuple[Scenario, Scenario]:
     """Keep one copy of every leaf that is the same for all teams.
 
     A batch built by broadcasting one template (the Monte-Carlo study's teams, the
-    closed-loop benchmark's) carries a copy of every value network per team; under `vmap` each network layer
-    then becomes a batched matrix-vector product that reads its weights once per team
-    (memory-bound) instead of one matrix-matrix product. With the shared leaves unbatched,
-    `simulate_batch(..., in_axes=in_axes)` computes the same rollout (up to rounding: the
-    products are grouped differently) faster: 1.5-1.8x for the hexagon scenario with learned networks, batch
-    4,096 (`benchmarks/closed_loop.py`).
+    closed-loop benchmark's) carries a copy of every value network per team; under `vmap`
+    each network layer then becomes a batched matrix-vector product that reads its weights
+    once per team (memory-bound) instead of one matrix-matrix product. With the shared
+    leaves unbatched, `simulate_batch(..., in_axes=in_axes)` computes the same rollout (up
+    to rounding: the products are grouped differently) faster: 1.5-1.8x for the hexagon
+    scenario with learned networks at batch 4,096 (`benchmarks/closed_loop.py`).
 
     Args:
         scenarios: a batched `Scenario` with concrete (not traced) leaves.
@@ -318,7 +318,7 @@ def simulate_batch(scenarios: Scenario, config: SimConfig, in_axes=0) -> Traject
 
 @partial(jax.jit, static_argnames=("config", "batched"))
 def _simulate_batch_jit(scenarios: Scenario, config: SimConfig, batched: tuple) -> Trajectory:
-    leaves, treedef = jax.tree_util.tree_flatten(scenarios)
+    treedef = jax.tree_util.tree_structure(scenarios)
     # (the in_axes tree travels as a tuple of per-leaf flags: hashable, so jit can key on it)
     in_axes = treedef.unflatten([0 if b else None for b in batched])
     return jax.vmap(lambda s: _simulate(s, config), in_axes=(in_axes,))(scenarios)
