@@ -15,17 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from prioqp_jax.qp import active_set as _as
-from prioqp_jax.qp.batch import _batched_forward, solve_qp_batch
+from prioqp_jax.qp.batch import DEFAULT_CHUNK, _batched_forward, solve_qp_batch
 from prioqp_jax.qp.diff import differentiable as _differentiable
 from prioqp_jax.qp.solution import QPSolution, QPStatus, cold_start
 
 __all__ = ["QPSolution", "QPStatus", "cold_start", "solve_qp", "solve_qp_batch", "validate_qp"]
 
-# Under vmap the fast path runs in chunks of this many lanes (`lax.map`), as in
-# `solve_qp_batch`: a vmapped while loop pivots as long as its slowest lane, so one chunk
-# for the whole batch made a 4,096-team closed loop wait for its slowest QP at every step
-# (float64 hexagon rollout: 13k -> 19k team-steps/s with chunks of 32).
-_VMAP_CHUNK = 32
 _METHODS = ("active_set", "osqp")
 
 
@@ -174,12 +169,14 @@ def _solve(P, q, G, h, A, b, y0_ineq, y0_eq, *, method, warm, max_iter, tol):
 
         @forward.def_vmap
         def _forward_batched(axis_size, in_batched, *args):
-            # Under vmap: the fast path on every lane, then the safeguarded path on the
+            # Under vmap: the fast path on every lane, in chunks as in solve_qp_batch (one
+            # chunk for a whole 4,096-team closed loop made every lane wait for the slowest
+            # QP at each step: 13k -> 19k team-steps/s), then the safeguarded path on the
             # lanes it could not certify only (gathered), instead of on the whole batch.
             args = [x if bat else jnp.broadcast_to(x, (axis_size,) + x.shape)
                     for x, bat in zip(args, in_batched, strict=True)]
             sol = _batched_forward(*args, warm=warm, max_iter=max_iter, tol=tol, eps=eps,
-                                   chunk=min(axis_size, _VMAP_CHUNK))
+                                   chunk=min(axis_size, DEFAULT_CHUNK))
             return sol, jax.tree_util.tree_map(lambda _: True, sol)
 
         fn = _differentiable(forward, eps=eps, act_tol=0.0)

@@ -315,6 +315,11 @@ def polish(sq: ScaledQP, w, eps, steps=3):
     return zt, w, err
 
 
+# A row whose component orthogonal to earlier face rows is below this fraction of its norm
+# counts as dependent on them.
+_DEPENDENT = 1e-10
+
+
 class _FaceQR(NamedTuple):
     """QR ``C_a = R Q`` of face rows (see :func:`_face_qr`); ``(k, n)``, ``(k, k)``, ``(k,)``."""
 
@@ -352,11 +357,6 @@ def _face_qr(C, a) -> _FaceQR:
     return _FaceQR(*lax.fori_loop(0, k, gram_schmidt, init))
 
 
-# A row whose component orthogonal to earlier face rows is below this fraction of its norm
-# counts as dependent on them.
-_DEPENDENT = 1e-10
-
-
 def _face_forward(f: _FaceQR, r):
     """``alpha`` with ``R alpha = r`` on the taken rows (0 elsewhere)."""
     piv = jnp.where(f.taken, jnp.diagonal(f.R), 1.0)
@@ -386,7 +386,7 @@ def face_solve(sq: ScaledQP, w, tol, passes: int = 8):
     rows squared: with huge multipliers on nearly dependent rows (lower slacks ~ 1/l^levels)
     it stalls at errors of 1e-6 although DAQP/quadprog solve the problem to 1e-15. Here the
     face point comes from a QR of the face rows (:func:`_face_qr`): ``z~ = -q~ + Q' alpha``
-    with ``R alpha = d~_a + C_a q~``, multipliers ``R' w = -alpha``. The face is then
+    with ``R alpha = c_a = d~_a + C~_a q~``, multipliers ``R' w = -alpha``. The face is then
     repaired as in a primal-dual active-set method, one change per pass:
 
     * a negative multiplier: the most negative row leaves;
@@ -405,18 +405,16 @@ def face_solve(sq: ScaledQP, w, tol, passes: int = 8):
     k = w.shape[0]
     C = sq.C
     dt = sq.c - sq.Cq
-    Cq = C @ sq.qt
     idx = jnp.arange(k)
 
     def one_pass(carry):
         p, a, best, _ = carry
         f = _face_qr(C, a)
-        alpha = _face_forward(f, dt + Cq)
+        alpha = _face_forward(f, sq.c)  # c = d~ + C~ q~
         zt = f.Q.T @ alpha - sq.qt
         wa = _face_backward(f, -alpha)
         s = dt - C @ zt
-        neg = jnp.max(jnp.where(is_eq, 0.0, -wa), initial=0.0)
-        err = jnp.maximum(_pivot.scaled_kkt_error(s, wa, is_eq), neg)
+        err = _pivot.scaled_kkt_error(s, wa, is_eq)
         err = jnp.where(jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(wa)), err, jnp.inf)
         keep = err < best[2]
         best = (jnp.where(keep, zt, best[0]), jnp.where(keep, wa, best[1]),

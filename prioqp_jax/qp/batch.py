@@ -36,6 +36,10 @@ __all__ = ["solve_qp_batch"]
 # Problems per round of the safeguarded path (static): typically well under 1 % of a batch
 # needs it, so one small round suffices; more rounds run if needed.
 _FALLBACK_BUFFER = 64
+# Problems per chunk of the fast path (also what `vmap(solve_qp)` uses): small chunks stay
+# in cache and keep a rare long pivot sequence from holding up many lanes (chunks of 128
+# or 512 were slower on the paper family, see benchmarks/README_qp.md).
+DEFAULT_CHUNK = 32
 
 
 def _batched_forward(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, eps, chunk):
@@ -130,7 +134,7 @@ def _validate_batch(P, q, G, h, A, b):
 
 def solve_qp_batch(P, q, G, h, A=None, b=None, *, init: QPSolution | None = None,
                    max_iter: int | None = None, tol: float | None = None,
-                   chunk: int = 32) -> QPSolution:
+                   chunk: int = DEFAULT_CHUNK) -> QPSolution:
     """Solve ``B`` problems ``min 1/2 z'P z + q'z  s.t.  G z <= h, A z = b`` of one shape.
 
     Args:

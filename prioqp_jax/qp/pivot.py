@@ -152,16 +152,18 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
 
 
 def scaled_kkt_error(s, w, is_eq):
-    """``max(primal infeasibility, |s_i| on positive multipliers)`` in scaled units.
+    """``max(primal infeasibility, |s_i| on positive multipliers, negative multipliers)``
+    in scaled units.
 
     Args:
         s: ``(k,)`` slacks ``d~ - C~ z~``. w: ``(k,)`` multipliers. is_eq: ``(k,)`` bool
-            (equality rows: ``|s_i|`` counts as infeasibility). Stationarity is not
-            measured: every caller builds ``z~ = -(q~ + C~'w)``.
+            (equality rows: ``|s_i|`` counts as infeasibility, ``w_i`` is free).
+            Stationarity is not measured: every caller builds ``z~ = -(q~ + C~'w)``.
     """
     err = jnp.max(jnp.where(is_eq, jnp.abs(s), jnp.maximum(-s, 0.0)), initial=0.0)
-    return jnp.maximum(err, jnp.max(jnp.where(~is_eq & (w > 0), jnp.abs(s), 0.0),
-                                    initial=0.0))
+    err = jnp.maximum(err, jnp.max(jnp.where(~is_eq & (w > 0), jnp.abs(s), 0.0),
+                                   initial=0.0))
+    return jnp.maximum(err, jnp.max(jnp.where(is_eq, 0.0, -w), initial=0.0))
 
 
 def tableau_polish(C, qt, dt, is_eq, pr: PivotResult, steps: int = 1):
@@ -185,8 +187,7 @@ def tableau_polish(C, qt, dt, is_eq, pr: PivotResult, steps: int = 1):
 
     def kkt_error(zt, w):
         s = dt - C @ zt
-        neg = jnp.max(jnp.where(is_eq, 0.0, -w), initial=0.0)
-        return jnp.maximum(scaled_kkt_error(s, w, is_eq), neg), s
+        return scaled_kkt_error(s, w, is_eq), s
 
     w = pr.w
     zt = -(qt + C.T @ w)

@@ -197,25 +197,25 @@ def compare_to_reference(batch: QPBatch, z, status=None, *, tol=1e-8, solver="da
     errs = np.full(B, np.nan)
     agree = cert = dis = failed = flagged = 0
     bad = []
+    other = "quadprog" if solver == "daqp" else "daqp"
     for k in range(B):
         A = batch.A[k] if batch.A.shape[1] else None
         b = batch.b[k] if batch.A.shape[1] else None
-        x, ok = reference_solve(batch.P[k], batch.q[k], batch.G[k], batch.h[k], A, b, solver)
+        data = (batch.P[k], batch.q[k], batch.G[k], batch.h[k], A, b)
+        x, ok = reference_solve(*data, solver)
+        tried_other = not ok
         if not ok:
-            other = "quadprog" if solver == "daqp" else "daqp"
-            x, ok = reference_solve(batch.P[k], batch.q[k], batch.G[k], batch.h[k], A, b, other)
+            x, ok = reference_solve(*data, other)
         if not ok:
             failed += 1
             continue
         gscale = max(1.0, np.abs(batch.G[k]).max(), np.abs(batch.h[k]).max())
-        if _violation_ld(batch.G[k], batch.h[k], A, b, x) > 1e-9 * gscale:
+        v_ref = _violation_ld(batch.G[k], batch.h[k], A, b, x)
+        if v_ref > 1e-9 * gscale and not tried_other:
             # The reference itself is infeasible (DAQP on slacks ~ 1/l^levels): use the
             # other reference solver when its point is more feasible.
-            other = "quadprog" if solver == "daqp" else "daqp"
-            x2, ok2 = reference_solve(batch.P[k], batch.q[k], batch.G[k], batch.h[k], A, b,
-                                      other)
-            if ok2 and (_violation_ld(batch.G[k], batch.h[k], A, b, x2)
-                        < _violation_ld(batch.G[k], batch.h[k], A, b, x)):
+            x2, ok2 = reference_solve(*data, other)
+            if ok2 and _violation_ld(batch.G[k], batch.h[k], A, b, x2) < v_ref:
                 x = x2
         if status is not None and int(status[k]) != 0:
             flagged += 1  # we did not claim SOLVED (e.g. INACCURATE): reported, not compared
