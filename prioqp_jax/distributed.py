@@ -27,7 +27,14 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from prioqp_jax.simulate import Scenario, SimConfig, Trajectory, _simulate, batched_leaves
+from prioqp_jax.simulate import (
+    Scenario,
+    SimConfig,
+    Trajectory,
+    _simulate,
+    batch_size,
+    map_leaves,
+)
 
 AXIS = "teams"
 
@@ -38,28 +45,6 @@ def team_mesh(devices=None) -> Mesh:
     if not devices:
         raise ValueError("devices must hold at least one device")
     return Mesh(np.asarray(devices), (AXIS,))
-
-
-def batch_size(tree, in_axes=0) -> int:
-    """The leading (team) axis length shared by every batched leaf of `tree`.
-
-    Args:
-        tree: a batched pytree. in_axes: 0 or the tree from
-            `prioqp_jax.simulate.share_common_leaves` (None leaves are shared, not batched).
-    """
-    flags = batched_leaves(tree, in_axes)
-    sizes = {np.shape(a)[0] if np.ndim(a) else None
-             for a, b in zip(jax.tree_util.tree_leaves(tree), flags, strict=True) if b}
-    if len(sizes) != 1 or None in sizes:
-        raise ValueError(f"every batched leaf must share one leading batch axis, got sizes {sizes}")
-    return sizes.pop()
-
-
-def _map_batched(fn, tree, in_axes):
-    """``fn`` on every batched leaf of `tree`; shared leaves pass through."""
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    flags = batched_leaves(tree, in_axes)
-    return treedef.unflatten([fn(a) if b else a for a, b in zip(leaves, flags, strict=True)])
 
 
 def pad_to_multiple(tree, multiple: int, in_axes=0):
@@ -77,21 +62,19 @@ def pad_to_multiple(tree, multiple: int, in_axes=0):
         a = jnp.asarray(a)
         return jnp.concatenate([a, jnp.broadcast_to(a[:1], (pad,) + a.shape[1:])], axis=0)
 
-    return _map_batched(grow, tree, in_axes), B
+    return map_leaves(tree, in_axes, grow), B
 
 
-def _shardings(tree, mesh: Mesh, in_axes):
-    """Per leaf: split along the teams axis (batched) or replicated on every device (shared)."""
-    split = NamedSharding(mesh, PartitionSpec(AXIS))
-    whole = NamedSharding(mesh, PartitionSpec())
-    treedef = jax.tree_util.tree_structure(tree)
-    return treedef.unflatten([split if b else whole for b in batched_leaves(tree, in_axes)])
+def _shardings(mesh: Mesh):
+    """``(split, replicated)`` shardings on `mesh`, for batched and shared leaves."""
+    return NamedSharding(mesh, PartitionSpec(AXIS)), NamedSharding(mesh, PartitionSpec())
 
 
 def shard_teams(tree, mesh: Mesh, in_axes=0):
     """Place `tree` (leading axis = teams) on `mesh`, split along the teams axis; leaves
     that `in_axes` marks shared are replicated."""
-    return jax.device_put(tree, _shardings(tree, mesh, in_axes))
+    split, whole = _shardings(mesh)
+    return jax.device_put(tree, map_leaves(tree, in_axes, lambda _: split, lambda _: whole))
 
 
 def sharded_simulator(config: SimConfig, mesh: Mesh, in_axes=0):
@@ -109,21 +92,17 @@ def sharded_simulator(config: SimConfig, mesh: Mesh, in_axes=0):
         A function taking a batched `Scenario` whose batch is a multiple of the mesh size;
         lower it once (``.lower(s).compile()``) to time compilation apart.
     """
-    if isinstance(in_axes, int) and in_axes == 0:
-        return _sharded_simulator(config, mesh, None, None)
+    # the in_axes tree is not hashable; its flattening (None leaves kept) is
     leaves, treedef = jax.tree_util.tree_flatten(in_axes, is_leaf=lambda a: a is None)
-    return _sharded_simulator(config, mesh, tuple(a == 0 for a in leaves), treedef)
+    return _sharded_simulator(config, mesh, tuple(leaves), treedef)
 
 
 @functools.lru_cache(maxsize=32)
-def _sharded_simulator(config: SimConfig, mesh: Mesh, batched, axes_def):
-    split = NamedSharding(mesh, PartitionSpec(AXIS))
-    if batched is None:
-        in_axes, in_shardings = 0, split
-    else:
-        whole = NamedSharding(mesh, PartitionSpec())
-        in_axes = axes_def.unflatten([0 if b else None for b in batched])
-        in_shardings = axes_def.unflatten([split if b else whole for b in batched])
+def _sharded_simulator(config: SimConfig, mesh: Mesh, axes_leaves: tuple, axes_def):
+    in_axes = axes_def.unflatten(axes_leaves)
+    split, whole = _shardings(mesh)
+    in_shardings = jax.tree_util.tree_map(lambda a: whole if a is None else split, in_axes,
+                                          is_leaf=lambda a: a is None)
     return jax.jit(
         lambda s: jax.vmap(lambda one: _simulate(one, config), in_axes=(in_axes,))(s),
         in_shardings=(in_shardings,),

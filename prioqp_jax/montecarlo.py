@@ -43,7 +43,7 @@ from prioqp_jax.controller import ControllerConfig
 from prioqp_jax.dynamics import single_integrator_team
 from prioqp_jax.priority import PrioritySchedule, priority_selectors
 from prioqp_jax.scenarios import NUM_ROBOTS, hexagon_tasks
-from prioqp_jax.simulate import Scenario, SimConfig, batched_leaves
+from prioqp_jax.simulate import Scenario, SimConfig, map_leaves
 from prioqp_jax.tasks import hexagon_weights, worst_edge_error
 
 NUM_TASKS = 4
@@ -264,10 +264,8 @@ def build_scenarios(draw: TeamDraw, settings: MonteCarloSettings, idx: np.ndarra
     with a leading axis ``len(idx)``; `build_shared_scenarios` stores the networks once)."""
     scen, in_axes = build_shared_scenarios(draw, settings, idx)
     B = len(idx)
-    leaves, treedef = jax.tree_util.tree_flatten(scen)
-    flags = batched_leaves(scen, in_axes)
-    return treedef.unflatten([a if b else jnp.broadcast_to(a, (B,) + jnp.shape(a))
-                              for a, b in zip(leaves, flags, strict=True)])
+    return map_leaves(scen, in_axes, lambda a: a,
+                      lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)))
 
 
 def _task_errors(x: np.ndarray, goals: np.ndarray) -> np.ndarray:

@@ -129,33 +129,44 @@ def _step(config: SimConfig, scenario: Scenario, carry, k):
     return (x_next, out.qp), record
 
 
-def check_scenario(scenario: Scenario, config: SimConfig, batched: bool = False) -> None:
+def check_scenario(scenario: Scenario, config: SimConfig, in_axes=None) -> None:
     """Raise `ValueError` naming the field if a scenario does not fit the config.
 
-    Checks shapes always and values (kappa > 0, finite x0) where they are concrete, so a
-    bad argument fails before anything is traced.
+    Checks shapes always and values (kappa > 0, finite x0, every team) where they are
+    concrete, so a bad argument fails before anything is traced.
+
+    Args:
+        scenario: one team, or a batch of teams when `in_axes` is given.
+        config: static rollout settings.
+        in_axes: None (one team), or 0 / the tree from `share_common_leaves` (a batch).
     """
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario must be a Scenario, got {type(scenario).__name__}")
     if not isinstance(config, SimConfig):
         raise ValueError(f"config must be a SimConfig, got {type(config).__name__}")
-    lead = 1 if batched else 0
     n = config.controller.dynamics.state_dim
     x0 = jnp.asarray(scenario.x0)
-    if x0.ndim != 1 + lead or x0.shape[-1] != n:
-        want = "(B, n)" if batched else "(n,)"
-        raise ValueError(f"scenario.x0 must have shape {want} with n = {n}, got {x0.shape}")
-    M = len(scenario.tasks)
+    one = scenario
+    if in_axes is not None:
+        if x0.ndim != 2 or x0.shape[1] != n:
+            raise ValueError(f"scenario.x0 must have shape (B, n) with n = {n}, got {x0.shape}")
+        if batch_size(scenario, in_axes) < 1:
+            raise ValueError("scenario must hold at least one team (B >= 1)")
+        one = team_view(scenario, in_axes)
+    if jnp.ndim(one.x0) != 1 or jnp.shape(one.x0)[0] != n:
+        raise ValueError(f"scenario.x0 must have shape (n,) with n = {n}, got {x0.shape}")
+    M = len(one.tasks)
     if M < 1:
         raise ValueError("scenario.tasks must hold at least one Task")
-    if scenario.schedule.num_tasks != M:
+    if one.schedule.num_tasks != M:
         raise ValueError(
-            f"scenario.schedule is built for {scenario.schedule.num_tasks} tasks, "
+            f"scenario.schedule is built for {one.schedule.num_tasks} tasks, "
             f"but scenario.tasks holds {M}"
         )
+    if jnp.ndim(one.kappa) != 0:
+        raise ValueError(f"scenario.kappa must be a scalar per team, got shape "
+                         f"{jnp.shape(scenario.kappa)}")
     kappa = jnp.asarray(scenario.kappa)
-    if kappa.ndim != lead:
-        raise ValueError(f"scenario.kappa must be a scalar per team, got shape {kappa.shape}")
     if not isinstance(kappa, jax.core.Tracer) and not bool(jnp.all(kappa > 0)):
         raise ValueError("scenario.kappa must be positive")
     if not isinstance(x0, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(x0))):
@@ -244,6 +255,33 @@ def batched_leaves(tree, in_axes=0) -> list:
     return [a == 0 for a in axes]
 
 
+def map_leaves(tree, in_axes, batched, shared=lambda a: a):
+    """``batched(leaf)`` on the leaves `in_axes` marks batched, ``shared(leaf)`` on the others.
+
+    E.g. ``map_leaves(tree, in_axes, lambda a: a[0])`` is the first team; replacing leaves by
+    shardings or by vmap axes gives the matching in_shardings / in_axes trees.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    flags = batched_leaves(tree, in_axes)
+    return treedef.unflatten([batched(a) if b else shared(a)
+                              for a, b in zip(leaves, flags, strict=True)])
+
+
+def batch_size(tree, in_axes=0) -> int:
+    """The leading (team) axis length shared by every batched leaf of `tree`.
+
+    Raises:
+        ValueError: if the batched leaves do not share one leading axis.
+    """
+    flags = batched_leaves(tree, in_axes)
+    sizes = {jnp.shape(a)[0] if jnp.ndim(a) else None
+             for a, b in zip(jax.tree_util.tree_leaves(tree), flags, strict=True) if b}
+    if len(sizes) != 1 or None in sizes:
+        raise ValueError(f"every batched leaf must share one leading batch axis, got sizes "
+                         f"{sizes} (shared leaves need the in_axes of share_common_leaves)")
+    return sizes.pop()
+
+
 def share_common_leaves(scenarios: Scenario) -> tuple[Scenario, Scenario]:
     """Keep one copy of every leaf that is the same for all teams.
 
@@ -279,9 +317,7 @@ def share_common_leaves(scenarios: Scenario) -> tuple[Scenario, Scenario]:
 
 def team_view(scenarios: Scenario, in_axes=0) -> Scenario:
     """The first team of a batch (batched leaves indexed at 0, shared leaves as they are)."""
-    flags = batched_leaves(scenarios, in_axes)
-    leaves, treedef = jax.tree_util.tree_flatten(scenarios)
-    return treedef.unflatten([a[0] if b else a for a, b in zip(leaves, flags, strict=True)])
+    return map_leaves(scenarios, in_axes, lambda a: a[0])
 
 
 def simulate_batch(scenarios: Scenario, config: SimConfig, in_axes=0) -> Trajectory:
@@ -300,20 +336,8 @@ def simulate_batch(scenarios: Scenario, config: SimConfig, in_axes=0) -> Traject
         ValueError: if the scenarios do not fit the config (see `check_scenario`), or the
             batched leaves do not share one batch size.
     """
-    if not isinstance(scenarios, Scenario):
-        raise ValueError(f"scenarios must be a Scenario, got {type(scenarios).__name__}")
-    n = config.controller.dynamics.state_dim if isinstance(config, SimConfig) else None
-    if jnp.ndim(scenarios.x0) != 2 or jnp.shape(scenarios.x0)[1] != n:
-        raise ValueError(f"scenarios.x0 must have shape (B, n) with n = {n}, got "
-                         f"{jnp.shape(scenarios.x0)}")
-    flags = batched_leaves(scenarios, in_axes)
-    leaves = jax.tree_util.tree_leaves(scenarios)
-    sizes = {jnp.shape(a)[0] if jnp.ndim(a) else None for a, b in zip(leaves, flags) if b}
-    if len(sizes) != 1 or None in sizes or 0 in sizes:
-        raise ValueError(f"every batched leaf of scenarios must share one leading batch "
-                         f"axis B >= 1, got sizes {sizes}")
-    check_scenario(team_view(scenarios, in_axes), config)
-    return _simulate_batch_jit(scenarios, config, tuple(flags))
+    check_scenario(scenarios, config, in_axes)
+    return _simulate_batch_jit(scenarios, config, tuple(batched_leaves(scenarios, in_axes)))
 
 
 @partial(jax.jit, static_argnames=("config", "batched"))

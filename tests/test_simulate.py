@@ -137,5 +137,11 @@ def test_shared_leaves_give_the_broadcast_batch_result():
         simulate_batch(shared, CONFIG, in_axes=(0, None))
     with pytest.raises(ValueError, match="batch axis"):
         simulate_batch(shared, CONFIG)  # shared leaves but no in_axes
+    # values are checked on every team, not only on the first
+    with pytest.raises(ValueError, match="kappa"):
+        simulate_batch(full.replace(kappa=full.kappa.at[2].set(-1.0)), CONFIG)
+    with pytest.raises(ValueError, match="x0"):
+        simulate_batch(shared.replace(x0=shared.x0.at[1, 0].set(jnp.nan)), CONFIG,
+                       in_axes=in_axes)
     with pytest.raises(ValueError, match="concrete"):
         jax.jit(lambda s: share_common_leaves(s)[0])(full)
