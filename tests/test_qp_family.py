@@ -152,3 +152,18 @@ def test_float32_family_within_1em4():
     r = compare_to_reference(batch, np.asarray(sol.z, np.float64), st, tol=1e-4)
     print("float32:", {k: v for k, v in r.items() if k not in ("errs", "bad")})
     assert r["agree"] + r["certified"] >= 0.995 * r["n"], r
+
+
+def test_float32_full_l_range_within_1em4():
+    # the family, l down to 1e-6: faces with nearly dependent priority rows are
+    # re-solved by QR in float32 (the Gram-based point was off by up to 4e-3: 98.6 % within
+    # 1e-4 before, 99.7 % after, on the benchmark's sample; here 1973 -> 2000 of 2000)
+    rng = np.random.default_rng(33)
+    batch = controller_family(rng, 2000, 6, 4, repeat=0)
+    sol = _solve(*[jnp.asarray(x, jnp.float32) for x in batch])
+    st = np.asarray(sol.status)
+    assert np.all(np.isfinite(np.asarray(sol.z)))
+    r = compare_to_reference(batch, np.asarray(sol.z, np.float64), st, tol=1e-4)
+    print("float32, l in [1e-6, 0.5]:", {k: v for k, v in r.items() if k not in ("errs", "bad")})
+    assert r["agree"] >= 0.995 * r["n"], r
+    assert r["max_err"] <= 1e-3, r

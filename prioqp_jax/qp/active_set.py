@@ -315,9 +315,18 @@ def polish(sq: ScaledQP, w, eps, steps=3):
     return zt, w, err
 
 
-# A row whose component orthogonal to earlier face rows is below this fraction of its norm
-# counts as dependent on them.
-_DEPENDENT = 1e-10
+def _low_precision(dtype) -> bool:
+    """float32 (and smaller): Gram-based face solves lose ``kappa(H_aa) ulp`` in ``z``."""
+    return jnp.finfo(dtype).eps > 1e-10
+
+
+def _dependent_threshold(dtype) -> float:
+    """A row whose component orthogonal to earlier face rows is below this fraction of its
+    norm counts as dependent on them. float32 cannot resolve angles between rows much below
+    sqrt(ulp) ~ 3e-4: a smaller threshold there keeps nearly dependent rows and an
+    ill-conditioned ``R`` (measured on the paper family: 1e-10 -> 994, 1e-4 -> 996 of 1,000
+    within 1e-4)."""
+    return 1e-4 if _low_precision(dtype) else 1e-10
 
 
 class _FaceQR(NamedTuple):
@@ -348,7 +357,7 @@ def _face_qr(C, a) -> _FaceQR:
         v = v - Q.T @ c2
         coef = coef + c2
         nrm = jnp.sqrt(jnp.sum(v * v))
-        ok = a[i] & (nrm > _DEPENDENT * jnp.sqrt(jnp.sum(ci * ci)))
+        ok = a[i] & (nrm > _dependent_threshold(dtype) * jnp.sqrt(jnp.sum(ci * ci)))
         Q = Q.at[i].set(jnp.where(ok, v / jnp.where(ok, nrm, 1.0), 0.0))
         R = R.at[i].set(jnp.where(a[i], coef, 0.0)).at[i, i].set(jnp.where(ok, nrm, 0.0))
         return Q, R, taken.at[i].set(ok)
@@ -428,7 +437,7 @@ def face_solve(sq: ScaledQP, w, tol, passes: int = 8):
         cj = C[j]
         coef = f.Q @ cj
         dependent = (jnp.sqrt(jnp.sum(jnp.square(cj - f.Q.T @ coef)))
-                     <= _DEPENDENT * jnp.sqrt(jnp.sum(cj * cj)))
+                     <= _dependent_threshold(C.dtype) * jnp.sqrt(jnp.sum(cj * cj)))
         beta = _face_backward(f, coef)
         ratio = jnp.where(f.taken & ~is_eq & (beta > 0), wa / jnp.where(beta > 0, beta, 1.0),
                           jnp.inf)
@@ -444,9 +453,27 @@ def face_solve(sq: ScaledQP, w, tol, passes: int = 8):
     return zt, jnp.where(is_eq, wa, jnp.maximum(wa, 0.0)), err
 
 
+# float32 only: a face whose regularized inverse ``(H_aa + eps I)^{-1}`` has an entry above
+# this (``kappa(H_aa) >= 100``, as ``H`` has a unit diagonal) is re-solved by QR. On the
+# paper family (priority rows with l ~ 1e-6..1e-3) the Gram-based point is then off by up to
+# 4e-3 in z although its scaled KKT error is ~1e-7 (measured: 986 of 1,000 problems within
+# 1e-4 before, see benchmarks/README_qp.md).
+_ILL_CONDITIONED_FACE = 100.0
+
+
+def _prefer_qr(sq: ScaledQP, w, tol, default, pred):
+    """``face_solve`` where ``pred``, kept when its scaled KKT error is within ``5 tol``."""
+    zq, wq, eq = _run_if(pred, lambda: face_solve(sq, w, tol), default)
+    take = pred & (eq <= 5 * tol)
+    return tuple(jnp.where(take, x, d) for x, d in zip((zq, wq, eq), default, strict=True))
+
+
 def _refine_face(sq: ScaledQP, w, eps, tol):
-    """The better (smaller scaled KKT error) of :func:`polish` and :func:`face_solve`."""
+    """The better (smaller scaled KKT error) of :func:`polish` and :func:`face_solve`
+    (in float32 the QR point whenever it is within ``5 tol``: it is the more accurate one)."""
     zp, wp, ep = polish(sq, w, eps, steps=_POLISH_STEPS)
+    if _low_precision(w.dtype):
+        zp, wp, ep = _prefer_qr(sq, wp, tol, (zp, wp, ep), jnp.ones((), bool))
     # (the QRs only where polish did not reach tol: most safeguarded solves end here)
     zf, wf, ef = _run_if(ep > tol, lambda: face_solve(sq, wp, tol), (zp, wp, ep))
     better = ef < ep
@@ -541,6 +568,11 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
         pr = _pivot.principal_pivoting(sq.H, sq.c, is_eq, W0, eps=eps, tol=tol,
                                        max_pivots=max_iter // 2)
         zt_f, w_f, err_f = _pivot.tableau_polish(sq.C, sq.qt, sq.c - sq.Cq, is_eq, pr)
+        if _low_precision(dtype):
+            face = pr.basis[:, None] & pr.basis[None, :]
+            ill = jnp.max(jnp.where(face, jnp.abs(pr.T), 0.0)) > _ILL_CONDITIONED_FACE
+            zt_f, w_f, err_f = _prefer_qr(sq, jnp.where(jnp.isfinite(w_f), w_f, 0.0), tol,
+                                          (zt_f, w_f, err_f), ill)
         # Certified with a margin (the final status allows 50 tol): the tableau accumulates
         # rounding, so borderline points get the safeguarded refinement below.
         fast = pr.done & (err_f <= 5 * tol) & jnp.all(jnp.isfinite(zt_f))
