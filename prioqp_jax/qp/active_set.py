@@ -502,14 +502,22 @@ def solve_active_set(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, e
                                    tol=tol, eps=eps, fallback=True)[0]
 
 
+# What a lane still needs after a staged solve (second output of solve_active_set_staged).
+DONE, NEEDS_SAFEGUARD, NEEDS_QR = 0, 1, 2
+
+
 def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, eps,
-                            fallback):
+                            fallback, defer_qr=False):
     """Single-instance proximal dual active-set solve; arguments already validated.
 
     With ``fallback=False`` only the fast path (principal pivoting + tableau polish) runs;
-    the second output then flags problems it could not certify, which the caller must
-    solve again with ``fallback=True`` (the batch path does this on the few flagged lanes
-    only). With ``fallback=True`` the second output is all False.
+    the second output (``int32``) is then ``NEEDS_SAFEGUARD`` for problems it could not
+    certify, which the caller must solve again with ``fallback=True`` (the batch path does
+    this on the few flagged lanes only). With ``fallback=True`` it is ``DONE``.
+    ``defer_qr=True`` (float32 fast path only): an ill-conditioned face is not re-solved by
+    QR here but returned as ``NEEDS_QR``, for the caller to solve again with
+    ``defer_qr=False`` on those lanes only (about 13 % of the paper family: under ``vmap``
+    the QR would otherwise run for every lane of a chunk).
 
     Args:
         P: ``(n,)`` or ``(n, n)``.  q: ``(n,)``.  G: ``(m, n)``.  h: ``(m,)``.
@@ -551,7 +559,7 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
         conv = jnp.ones((), bool)
         infeas = jnp.zeros((), bool)
         perr = jnp.zeros((), dtype)
-        redo = jnp.zeros((), bool)
+        stage = jnp.asarray(DONE, jnp.int32)
         sq = None
     else:
         sq = _scale(Pf, q_s, C, d, is_eq)
@@ -568,11 +576,14 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
         pr = _pivot.principal_pivoting(sq.H, sq.c, is_eq, W0, eps=eps, tol=tol,
                                        max_pivots=max_iter // 2)
         zt_f, w_f, err_f = _pivot.tableau_polish(sq.C, sq.qt, sq.c - sq.Cq, is_eq, pr)
+        ill = jnp.zeros((), bool)
         if _low_precision(dtype):
             face = pr.basis[:, None] & pr.basis[None, :]
             ill = jnp.max(jnp.where(face, jnp.abs(pr.T), 0.0)) > _ILL_CONDITIONED_FACE
-            zt_f, w_f, err_f = _prefer_qr(sq, jnp.where(jnp.isfinite(w_f), w_f, 0.0), tol,
-                                          (zt_f, w_f, err_f), ill)
+            if not defer_qr:
+                zt_f, w_f, err_f = _prefer_qr(sq, jnp.where(jnp.isfinite(w_f), w_f, 0.0), tol,
+                                              (zt_f, w_f, err_f), ill)
+                ill = jnp.zeros((), bool)
         # Certified with a margin (the final status allows 50 tol): the tableau accumulates
         # rounding, so borderline points get the safeguarded refinement below.
         fast = pr.done & (err_f <= 5 * tol) & jnp.all(jnp.isfinite(zt_f))
@@ -583,11 +594,12 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
                 max_iter=max_iter - pr.iterations, skip=fast)
             zt, w, perr = _run_if(~fast, lambda: _refine_face(sq, w, eps, tol), (zt_f, w_f, err_f))
             it = it + pr.iterations
-            redo = jnp.zeros((), bool)
+            stage = jnp.asarray(DONE, jnp.int32)
         else:
             zt, w, perr, it, conv = zt_f, w_f, err_f, pr.iterations, fast
             infeas = jnp.zeros((), bool)
-            redo = good & ~fast
+            stage = jnp.where(good & ~fast, NEEDS_SAFEGUARD,
+                              jnp.where(good & ill, NEEDS_QR, DONE)).astype(jnp.int32)
         zt = zt * sq.sigma
 
     if P.ndim == 1:
@@ -617,4 +629,4 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
     res = kkt_residual(P_safe, q_s, jnp.where(good, G, 0.0), jnp.where(good, h, 1.0),
                        jnp.where(good, A, 0.0), jnp.where(good, b, 0.0), z, y_ineq, y_eq)
     return QPSolution(z=z, y_ineq=y_ineq, y_eq=y_eq, status=status,
-                      iterations=it.astype(jnp.int32), kkt_residual=res), redo
+                      iterations=it.astype(jnp.int32), kkt_residual=res), stage

@@ -8,7 +8,10 @@ throughput on a CPU:
    polish, :mod:`prioqp_jax.qp.pivot`) only as long as its own slowest problem, and stays in
    cache. A vmapped ``while_loop`` runs every lane as long as the slowest one, so small
    chunks keep a rare long pivot sequence from holding up the whole batch.
-2. *Safeguarded path on the rest only.* The few problems the fast path cannot certify
+2. *float32: QR on ill-conditioned faces only.* In float32 the fast path flags faces whose
+   Gram matrix is ill-conditioned (``NEEDS_QR``, see :mod:`prioqp_jax.qp.active_set`);
+   those lanes are gathered, ``B/16`` per round, and re-solved with the QR face solve.
+3. *Safeguarded path on the rest only.* The few problems the fast path cannot certify
    (dependent active rows at roundoff level, huge multipliers, infeasibility, ...) are
    gathered into a small buffer (``jnp.nonzero`` with a static size) and solved by the full
    single-instance solver, as many rounds as needed; ``vmap(solve_qp)`` instead runs the
@@ -42,15 +45,10 @@ _FALLBACK_BUFFER = 64
 DEFAULT_CHUNK = 32
 
 
-def _batched_forward(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, eps, chunk):
-    B = q.shape[0]
-    staged = partial(_as.solve_active_set_staged, warm=warm, max_iter=max_iter, tol=tol,
-                     eps=eps)
-    fast = jax.vmap(partial(staged, fallback=False))
-    full = jax.vmap(partial(staged, fallback=True))
-    args = (P, q, G, h, A, b, y0_ineq, y0_eq)
-
-    # 1. fast path, chunk by chunk (padding repeats the last problem; it is dropped)
+def _chunked(solve, args, chunk):
+    """``solve`` (vmapped) over ``args`` in chunks of ``chunk`` (``lax.map``); padding
+    repeats the last problem and is dropped."""
+    B = args[1].shape[0]
     nch = -(-B // chunk)
     pad = nch * chunk - B
 
@@ -59,22 +57,48 @@ def _batched_forward(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, e
             x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
         return x.reshape((nch, chunk) + x.shape[1:])
 
-    sol, redo = lax.map(lambda a: fast(*a), tuple(split(x) for x in args))
-    sol, redo = jax.tree_util.tree_map(lambda x: x.reshape((nch * chunk,) + x.shape[2:])[:B],
-                                       (sol, redo))
+    out = lax.map(lambda a: solve(*a), tuple(split(x) for x in args))
+    return jax.tree_util.tree_map(lambda x: x.reshape((nch * chunk,) + x.shape[2:])[:B], out)
 
-    # 2. safeguarded path on the flagged lanes, a small buffer at a time
-    F = min(B, _FALLBACK_BUFFER)
+
+def _in_rounds(solve, args, sol, stage, code, size):
+    """Re-solve the lanes whose ``stage == code`` with ``solve``, ``size`` lanes per round
+    (gathered by ``jnp.nonzero`` with a static size), as many rounds as needed."""
+    B = stage.shape[0]
 
     def body(carry):
-        sol, redo = carry
-        idx = jnp.nonzero(redo, size=F, fill_value=B)[0]
+        sol, stage = carry
+        idx = jnp.nonzero(stage == code, size=size, fill_value=B)[0]
         safe_idx = jnp.minimum(idx, B - 1)  # padding slots re-solve the last problem
-        sub, _ = full(*(x[safe_idx] for x in args))
+        sub, sub_stage = solve(*(x[safe_idx] for x in args))
         sol = jax.tree_util.tree_map(lambda a, s: a.at[idx].set(s, mode="drop"), sol, sub)
-        return sol, redo.at[idx].set(False, mode="drop")
+        return sol, stage.at[idx].set(sub_stage, mode="drop")
 
-    sol, _ = lax.while_loop(lambda carry: jnp.any(carry[1]), body, (sol, redo))
+    return lax.while_loop(lambda carry: jnp.any(carry[1] == code), body, (sol, stage))
+
+
+def _batched_forward(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, eps, chunk):
+    B = q.shape[0]
+    staged = partial(_as.solve_active_set_staged, warm=warm, max_iter=max_iter, tol=tol,
+                     eps=eps)
+    args = (P, q, G, h, A, b, y0_ineq, y0_eq)
+
+    # 1. fast path, chunk by chunk (float32 defers the QR of ill-conditioned faces)
+    fast = jax.vmap(partial(staged, fallback=False, defer_qr=True))
+    sol, stage = _chunked(fast, args, chunk)
+
+    # 2. float32: those faces re-solved with the QR, on the lanes that need it only, in
+    #    rounds of B/16 lanes (about 13 % of the paper family needs it; inline, every chunk
+    #    with one such lane paid for 32)
+    if _as._low_precision(q.dtype):
+        size = min(B, max(chunk, B // 16 // chunk * chunk))
+        qr = jax.vmap(partial(staged, fallback=False))
+        sol, stage = _in_rounds(lambda *a: _chunked(qr, a, chunk), args, sol, stage,
+                                _as.NEEDS_QR, size)
+
+    # 3. safeguarded path on the flagged lanes, a small buffer at a time
+    full = jax.vmap(partial(staged, fallback=True))
+    sol, _ = _in_rounds(full, args, sol, stage, _as.NEEDS_SAFEGUARD, min(B, _FALLBACK_BUFFER))
     return sol
 
 
