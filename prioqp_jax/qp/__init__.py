@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from prioqp_jax.qp import active_set as _as
-from prioqp_jax.qp.batch import DEFAULT_CHUNK, _batched_forward, solve_qp_batch
+from prioqp_jax.qp.batch import _batched_forward, solve_qp_batch
+from prioqp_jax.qp.chunks import DEFAULT_CHUNK
 from prioqp_jax.qp.diff import differentiable as _differentiable
 from prioqp_jax.qp.solution import QPSolution, QPStatus, cold_start
 

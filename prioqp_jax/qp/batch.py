@@ -31,6 +31,7 @@ import numpy as np
 from jax import lax
 
 from prioqp_jax.qp import active_set as _as
+from prioqp_jax.qp.chunks import DEFAULT_CHUNK, chunked
 from prioqp_jax.qp.diff import differentiable
 from prioqp_jax.qp.solution import QPSolution
 
@@ -39,26 +40,6 @@ __all__ = ["solve_qp_batch"]
 # Problems per round of the safeguarded path (static): typically well under 1 % of a batch
 # needs it, so one small round suffices; more rounds run if needed.
 _FALLBACK_BUFFER = 64
-# Problems per chunk of the fast path (also what `vmap(solve_qp)` uses): small chunks stay
-# in cache and keep a rare long pivot sequence from holding up many lanes (chunks of 128
-# or 512 were slower on the paper family, see benchmarks/README_qp.md).
-DEFAULT_CHUNK = 32
-
-
-def _chunked(solve, args, chunk):
-    """``solve`` (vmapped) over ``args`` in chunks of ``chunk`` (``lax.map``); padding
-    repeats the last problem and is dropped."""
-    B = args[1].shape[0]
-    nch = -(-B // chunk)
-    pad = nch * chunk - B
-
-    def split(x):
-        if pad:
-            x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
-        return x.reshape((nch, chunk) + x.shape[1:])
-
-    out = lax.map(lambda a: solve(*a), tuple(split(x) for x in args))
-    return jax.tree_util.tree_map(lambda x: x.reshape((nch * chunk,) + x.shape[2:])[:B], out)
 
 
 def _in_rounds(solve, args, sol, stage, code, size):
@@ -85,7 +66,7 @@ def _batched_forward(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, e
 
     # 1. fast path, chunk by chunk (float32 defers the QR of ill-conditioned faces)
     fast = jax.vmap(partial(staged, fallback=False, defer_qr=True))
-    sol, stage = _chunked(fast, args, chunk)
+    sol, stage = chunked(fast, args, chunk)
 
     # 2. float32: those faces re-solved with the QR, on the lanes that need it only, in
     #    rounds of B/16 lanes (about 13 % of the paper family needs it; inline, every chunk
@@ -93,7 +74,7 @@ def _batched_forward(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, e
     if _as._low_precision(q.dtype):
         size = min(B, max(chunk, B // 16 // chunk * chunk))
         qr = jax.vmap(partial(staged, fallback=False))
-        sol, stage = _in_rounds(lambda *a: _chunked(qr, a, chunk), args, sol, stage,
+        sol, stage = _in_rounds(lambda *a: chunked(qr, a, chunk), args, sol, stage,
                                 _as.NEEDS_QR, size)
 
     # 3. safeguarded path on the flagged lanes, a small buffer at a time
