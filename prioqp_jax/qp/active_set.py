@@ -324,8 +324,8 @@ def _dependent_threshold(dtype) -> float:
     """A row whose component orthogonal to earlier face rows is below this fraction of its
     norm counts as dependent on them. float32 cannot resolve angles between rows much below
     sqrt(ulp) ~ 3e-4: a smaller threshold there keeps nearly dependent rows and an
-    ill-conditioned ``R`` (measured on the paper family: 1e-10 -> 994, 1e-4 -> 996 of 1,000
-    within 1e-4)."""
+    ill-conditioned ``R`` (measured with the face solve on every problem of the benchmark's
+    1,000-problem paper-family sample: 1e-10 -> 994, 1e-4 -> 996 within 1e-4)."""
     return 1e-4 if _low_precision(dtype) else 1e-10
 
 

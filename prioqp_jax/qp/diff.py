@@ -99,7 +99,8 @@ def differentiable(forward, *, eps, act_tol=0.0, batched=False):
 
     The warm-start multipliers get zero cotangents (the solution does not depend on them).
     ``batched=True``: ``forward`` maps a leading batch axis of every argument (the
-    backward pass is then the vmapped single-problem VJP).
+    backward pass is then the single-problem VJP, vmapped in chunks); otherwise the VJP's
+    own ``vmap`` (``vmap(solve_qp)``) runs in chunks.
     """
     vjp = partial(kkt_vjp, eps=eps, act_tol=act_tol)
     # Batched, the backward runs in chunks like the forward (its forced pivots are a
