@@ -107,3 +107,29 @@ def test_warm_start_gets_no_gradient_and_same_value():
     g_cold = jax.grad(lambda q: jnp.sum(solve_qp(args[0], q, args[2], args[3]).z))(args[1])
     g_warm = jax.grad(f)(args[1], sol)
     np.testing.assert_allclose(g_warm, g_cold, rtol=1e-10, atol=1e-12)
+
+
+def test_vmapped_gradient_in_chunks_does_not_depend_on_the_chunking():
+    # 45 problems: the backward under vmap runs in chunks of 32 (the second one padded by
+    # repeating the last problem). Each lane's gradient must not depend on its chunk-mates or
+    # the padding: equal to the gradients of the 32- and 13-problem batches (one chunk each,
+    # no padding). (Single-problem gradients are not a valid oracle here: with dependent
+    # active rows the multipliers, and so dG, are not unique.)
+    from prioqp_jax.qp.problems import controller_family
+
+    rng = np.random.default_rng(7)
+    batch = controller_family(rng, 45, 3, 3, l_range=(0.05, 0.5), kappa_range=(1.0, 100.0))
+    P, q, G, h, A, b = map(jnp.asarray, batch)
+
+    def loss(q, G, h, P, A, b):
+        z = jax.vmap(solve_qp)(P, q, G, h, A, b).z
+        return jnp.sum(z * jnp.arange(1.0, z.shape[1] + 1.0))
+
+    grad = jax.grad(loss, argnums=(0, 1, 2))
+    full = grad(q, G, h, P, A, b)
+    parts = [grad(*(x[sl] for x in (q, G, h, P, A, b))) for sl in (slice(0, 32), slice(32, 45))]
+    for k, gf in enumerate(full):
+        assert gf.shape[0] == 45 and np.all(np.isfinite(np.asarray(gf)))
+        expect = np.concatenate([np.asarray(part[k]) for part in parts])
+        np.testing.assert_allclose(np.asarray(gf), expect, rtol=1e-12, atol=1e-14)
+    assert float(jnp.max(jnp.abs(full[2]))) > 0  # some constraint is active: h matters
