@@ -1,0 +1,369 @@
+"""Pivot-kernel variants: three rewrites of the principal-pivoting loop, side by side.
+
+A record of what did *not* pay off (benchmarks/README_qp.md, "What did not pay off"): each
+variant makes exactly the same pivots as :func:`prioqp_jax.qp.pivot.principal_pivoting`
+(checked bit for bit before timing), organized differently for XLA's CPU backend:
+
+* ``carried``: the pivot selection as one variadic reduction that also returns the pivot's
+  value, diagonal entry and side, carried in the loop state (fewer reductions per pivot);
+* ``batch_explicit``: the chunk's loop written over an explicit batch axis instead of as a
+  vmapped ``while_loop`` (8 kernels per pivot instead of ~25);
+* ``batch_last``: batch-last layout ``(k, k, chunk)`` with the reductions over the k rows
+  unrolled into elementwise operations across lanes.
+
+Run: ``python benchmarks/pivot_kernels.py --out results/benchmarks`` (one process, float64,
+the paper family's scaled dual Hessians, B = 32,768, chunks of 32 and 128); writes
+``pivot_kernels.json`` with microseconds per QP and the ratio to the library kernel.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from typing import NamedTuple
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax import lax  # noqa: E402
+
+from prioqp_jax.qp import active_set as _as  # noqa: E402
+from prioqp_jax.qp import pivot as _pivot  # noqa: E402
+from prioqp_jax.qp.pivot import PivotResult  # noqa: E402
+from prioqp_jax.qp.problems import controller_family  # noqa: E402
+
+
+class _S2(NamedTuple):
+    T: jax.Array
+    v: jax.Array
+    diag: jax.Array
+    basis: jax.Array
+    tried: jax.Array
+    it: jax.Array
+    total: jax.Array
+    broken: jax.Array
+    kk: jax.Array
+    key: jax.Array   # selection key of kk: -inf forced, +inf nothing due
+    vk: jax.Array
+    pk: jax.Array
+    ink: jax.Array
+
+def _pick2(key, *vals):
+    """(min key, its first index, vals at that index): one variadic reduction."""
+    k = key.shape[0]
+    iota = lax.iota(jnp.int32, k)
+    def comb(a, b):
+        ka, ia = a[0], a[1]
+        kb, ib = b[0], b[1]
+        take_b = (kb < ka) | ((kb == ka) & (ib < ia))
+        return tuple(jnp.where(take_b, y, x) for x, y in zip(a, b, strict=True))
+    init = (jnp.array(jnp.inf, key.dtype), jnp.array(k, jnp.int32)) + tuple(
+        jnp.zeros((), x.dtype) for x in vals)
+    return lax.reduce((key, iota) + vals, init, comb, (0,))
+
+def principal_pivoting2(H, c, is_eq, W0, *, eps, tol, max_pivots):
+    """Variant ``carried``: one variadic selection reduction, pivot data in the state."""
+    k = H.shape[0]
+    dtype = c.dtype
+    iota = jnp.arange(k)
+    T0 = H + eps * jnp.eye(k, dtype=dtype)
+    forced = is_eq | W0
+    tiny = 0.1 * eps
+    big = jnp.finfo(dtype).max
+
+    def select(v, diag, basis, tried, it):
+        rem = forced & ~tried
+        cand = jnp.where(is_eq & basis, jnp.inf, v)
+        infeasible = cand < -tol
+        rule = jnp.where(it < k, jnp.maximum(cand, -big), -big)
+        key = jnp.where(rem, -jnp.inf, jnp.where(infeasible, rule, jnp.inf))
+        kmin, kk, vk, pk, ink = _pick2(key, v, diag, basis)
+        return kk, kmin, vk, pk, ink
+
+    def cond(st):
+        by_force = st.key == -jnp.inf
+        return ((st.key < jnp.inf) & ~st.broken & (by_force | (st.it < max_pivots))
+                & (st.total < max_pivots + k))
+
+    def body(st):
+        eb = iota == st.kk
+        e = eb.astype(dtype)
+        col = jnp.sum(st.T * e[None, :], axis=1)
+        piv = st.pk
+        ok = jnp.isfinite(piv) & (piv > tiny)
+        ip = 1.0 / jnp.where(ok, piv, 1.0)
+        sgn = jnp.where(st.basis == st.ink, 1.0, -1.0).astype(dtype)
+        u = col + e
+        rho = jnp.where(eb, -ip, sgn * col * ip)
+        T = jnp.where(eb[None, :], -e[:, None], st.T) - u[:, None] * rho[None, :]
+        diag = jnp.where(eb, -1.0, st.diag) - u * rho
+        v = jnp.where(eb, -st.vk * ip, st.v - col * (st.vk * ip))
+        basis = st.basis ^ eb
+        tried = st.tried | (eb & forced)
+        by_force = st.key == -jnp.inf
+        it = st.it + (~by_force).astype(jnp.int32)
+        return _S2(T, v, diag, basis, tried, it, st.total + 1, ~ok,
+                  *select(v, diag, basis, tried, it))
+
+    basis0 = jnp.zeros((k,), bool)
+    it0 = jnp.zeros((), jnp.int32)
+    d0 = jnp.diagonal(T0)
+    st0 = _S2(T0, c, d0, basis0, basis0, it0, it0, jnp.zeros((), bool),
+             *select(c, d0, basis0, basis0, it0))
+    st = lax.while_loop(cond, body, st0)
+    done = ~(st.key < jnp.inf) & ~st.broken & jnp.all(jnp.isfinite(st.v))
+    w = jnp.where(st.basis, st.v, 0.0)
+    w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
+    return PivotResult(w=w, basis=st.basis, T=st.T, iterations=st.it, done=done)
+
+
+class _S3(NamedTuple):
+    T: jax.Array      # (C, k, k)
+    V: jax.Array      # (C, 4, k) rows: v, diag, basis (0/1), tried (0/1)
+    S: jax.Array      # (C, 8): it, total, broken, kk, key, vk, pk, ink
+
+def _pick3(key, vals):
+    """key (C,k), vals (C, r, k) -> (min key (C,), index (C,) f, vals at index (C, r))."""
+    C, k = key.shape
+    iota = jnp.broadcast_to(lax.iota(key.dtype, k), key.shape)
+    def comb(a, b):
+        take_b = (b[0] < a[0]) | ((b[0] == a[0]) & (b[1] < a[1]))
+        return tuple(jnp.where(take_b, y, x) for x, y in zip(a, b, strict=True))
+    ops = (key, iota) + tuple(vals[:, r] for r in range(vals.shape[1]))
+    init = ((jnp.array(jnp.inf, key.dtype), jnp.array(k, key.dtype))
+            + (jnp.zeros((), key.dtype),) * vals.shape[1])
+    out = lax.reduce(ops, init, comb, (1,))
+    return out[0], out[1], jnp.stack(out[2:], axis=1)
+
+def principal_pivoting_batch(H, c, is_eq, W0, *, eps, tol, max_pivots):
+    """Variant ``batch_explicit``: H (C,k,k), c (C,k), is_eq (k,), W0 (C,k) bool."""
+    C, k = c.shape
+    dtype = c.dtype
+    iota = jnp.arange(k, dtype=dtype)
+    T0 = H + eps * jnp.eye(k, dtype=dtype)
+    forced = (is_eq[None, :] | W0)
+    tiny = 0.1 * eps
+    big = jnp.finfo(dtype).max
+    eqf = is_eq[None, :]
+
+    def select(v, diag, basis, tried, it):
+        rem = forced & ~tried
+        cand = jnp.where(eqf & basis, jnp.inf, v)
+        infeasible = cand < -tol
+        rule = jnp.where(it[:, None] < k, jnp.maximum(cand, -big), -big)
+        key = jnp.where(rem, -jnp.inf, jnp.where(infeasible, rule, jnp.inf))
+        kmin, kk, picked = _pick3(key, jnp.stack([v, diag, basis.astype(dtype)], axis=1))
+        return kmin, kk, picked
+
+    def cond(st):
+        it, total, broken, kk, key = (st.S[:, i] for i in range(5))
+        by_force = key == -jnp.inf
+        act = ((key < jnp.inf) & (broken == 0) & (by_force | (it < max_pivots))
+               & (total < max_pivots + k))
+        return jnp.any(act)
+
+    def body(st):
+        it, total, broken, kk, key, vk, pk, ink = (st.S[:, i] for i in range(8))
+        v, diag, basis, tried = st.V[:, 0], st.V[:, 1], st.V[:, 2] > 0, st.V[:, 3] > 0
+        by_force = key == -jnp.inf
+        act = ((key < jnp.inf) & (broken == 0) & (by_force | (it < max_pivots))
+               & (total < max_pivots + k))
+        eb = (iota[None, :] == kk[:, None]) & act[:, None]   # inactive lanes: no pivot
+        e = eb.astype(dtype)
+        col = jnp.sum(st.T * e[:, None, :], axis=2)
+        ok = jnp.isfinite(pk) & (pk > tiny)
+        ip = 1.0 / jnp.where(ok, pk, 1.0)
+        ipa = jnp.where(act, ip, 0.0)
+        sgn = jnp.where(basis == (ink > 0)[:, None], 1.0, -1.0).astype(dtype)
+        u = col + e
+        rho = jnp.where(eb, -ipa[:, None], sgn * col * ipa[:, None])
+        T = jnp.where(eb[:, None, :], -e[:, :, None], st.T) - u[:, :, None] * rho[:, None, :]
+        diag = jnp.where(eb, -1.0, diag) - u * rho
+        v = jnp.where(eb, -vk[:, None] * ipa[:, None], v - col * (vk * ipa)[:, None])
+        basis = basis ^ eb
+        tried = tried | (eb & forced)
+        it = it + (act & ~by_force).astype(dtype)
+        total = total + act.astype(dtype)
+        broken = jnp.where(act, (~ok).astype(dtype), broken)
+        kmin, kk, picked = select(v, diag, basis, tried, it)
+        V = jnp.stack([v, diag, basis.astype(dtype), tried.astype(dtype)], axis=1)
+        S = jnp.concatenate([jnp.stack([it, total, broken, kk, kmin], axis=1), picked], axis=1)
+        return _S3(T, V, S)
+
+    zeros = jnp.zeros((C,), dtype)
+    d0 = jnp.diagonal(T0, axis1=1, axis2=2)
+    b0 = jnp.zeros((C, k), bool)
+    kmin, kk, picked = select(c, d0, b0, b0, zeros)
+    st0 = _S3(T0, jnp.stack([c, d0, b0.astype(dtype), b0.astype(dtype)], axis=1),
+             jnp.concatenate([jnp.stack([zeros, zeros, zeros, kk, kmin], axis=1), picked], axis=1))
+    st = lax.while_loop(cond, body, st0)
+    v, basis = st.V[:, 0], st.V[:, 2] > 0
+    key, broken = st.S[:, 4], st.S[:, 2]
+    done = ~(key < jnp.inf) & (broken == 0) & jnp.all(jnp.isfinite(v), axis=1)
+    w = jnp.where(basis, v, 0.0)
+    w = jnp.where(eqf, w, jnp.maximum(w, 0.0))
+    return PivotResult(w=w, basis=basis, T=st.T, iterations=st.S[:, 0].astype(jnp.int32), done=done)
+
+
+class _S4(NamedTuple):
+    T: jax.Array      # (k, k, C)
+    v: jax.Array      # (k, C)
+    diag: jax.Array   # (k, C)
+    basis: jax.Array  # (k, C) bool
+    tried: jax.Array  # (k, C) bool
+    it: jax.Array     # (C,) int32
+    total: jax.Array  # (C,)
+    broken: jax.Array # (C,) bool
+    kk: jax.Array     # (C,) int32
+    key: jax.Array    # (C,)
+    vk: jax.Array
+    pk: jax.Array
+    ink: jax.Array    # (C,) bool
+
+def _pick4(key, v, diag, basis):
+    """Unrolled first-argmin over the k rows of (k, C) arrays: elementwise over lanes."""
+    k = key.shape[0]
+    bk, bi, bv, bd, bb = key[0], jnp.zeros(key.shape[1:], jnp.int32), v[0], diag[0], basis[0]
+    for i in range(1, k):
+        t = key[i] < bk
+        bk = jnp.where(t, key[i], bk)
+        bi = jnp.where(t, i, bi)
+        bv = jnp.where(t, v[i], bv)
+        bd = jnp.where(t, diag[i], bd)
+        bb = jnp.where(t, basis[i], bb)
+    return bi, bk, bv, bd, bb
+
+def principal_pivoting_bl(H, c, is_eq, W0, *, eps, tol, max_pivots):
+    """Variant ``batch_last``: H (k,k,C), c (k,C), is_eq (k,), W0 (k,C)."""
+    k, C = c.shape
+    dtype = c.dtype
+    iota = jnp.arange(k, dtype=jnp.int32)[:, None]
+    T0 = H + eps * jnp.eye(k, dtype=dtype)[:, :, None]
+    eqc = is_eq[:, None]
+    forced = eqc | W0
+    tiny = 0.1 * eps
+    big = jnp.finfo(dtype).max
+
+    def select(v, diag, basis, tried, it):
+        rem = forced & ~tried
+        cand = jnp.where(eqc & basis, jnp.inf, v)
+        infeasible = cand < -tol
+        rule = jnp.where(it[None, :] < k, jnp.maximum(cand, -big), -big)
+        key = jnp.where(rem, -jnp.inf, jnp.where(infeasible, rule, jnp.inf))
+        return _pick4(key, v, diag, basis)
+
+    def active(st):
+        by_force = st.key == -jnp.inf
+        return ((st.key < jnp.inf) & ~st.broken & (by_force | (st.it < max_pivots))
+                & (st.total < max_pivots + k))
+
+    def body(st):
+        act = active(st)
+        by_force = st.key == -jnp.inf
+        eb = (iota == st.kk[None, :]) & act[None, :]
+        e = eb.astype(dtype)
+        col = st.T[:, 0, :] * e[0][None, :]
+        for j in range(1, k):
+            col = col + st.T[:, j, :] * e[j][None, :]
+        ok = jnp.isfinite(st.pk) & (st.pk > tiny)
+        ip = jnp.where(act, 1.0 / jnp.where(ok, st.pk, 1.0), 0.0)
+        sgn = jnp.where(st.basis == st.ink[None, :], 1.0, -1.0).astype(dtype)
+        u = col + e
+        rho = jnp.where(eb, -ip[None, :], sgn * col * ip[None, :])
+        T = jnp.where(eb[None, :, :], -e[:, None, :], st.T) - u[:, None, :] * rho[None, :, :]
+        diag = jnp.where(eb, -1.0, st.diag) - u * rho
+        v = jnp.where(eb, -(st.vk * ip)[None, :], st.v - col * (st.vk * ip)[None, :])
+        basis = st.basis ^ eb
+        tried = st.tried | (eb & forced)
+        it = st.it + (act & ~by_force).astype(jnp.int32)
+        total = st.total + act.astype(jnp.int32)
+        broken = st.broken | (act & ~ok)
+        return _S4(T, v, diag, basis, tried, it, total, broken, *select(v, diag, basis, tried, it))
+
+    zc = jnp.zeros((C,), jnp.int32)
+    d0 = jnp.stack([T0[i, i] for i in range(k)])
+    b0 = jnp.zeros((k, C), bool)
+    st0 = _S4(T0, c, d0, b0, b0, zc, zc, jnp.zeros((C,), bool), *select(c, d0, b0, b0, zc))
+    st = lax.while_loop(lambda st: jnp.any(active(st)), body, st0)
+    done = ~(st.key < jnp.inf) & ~st.broken & jnp.all(jnp.isfinite(st.v), axis=0)
+    w = jnp.where(st.basis, st.v, 0.0)
+    w = jnp.where(eqc, w, jnp.maximum(w, 0.0))
+    return PivotResult(w=w, basis=st.basis, T=st.T, iterations=st.it, done=done)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="results/benchmarks/")
+    ap.add_argument("--batch", type=int, default=32768)
+    args = ap.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    B = args.batch
+    fam = controller_family(np.random.default_rng(0), B, 6, 4, repeat=0)
+    P, q, G, h = [jnp.asarray(x) for x in fam[:4]]
+    m = G.shape[1]
+    is_eq = jnp.zeros((m,), bool)
+    tol, eps = _as.default_tol(jnp.float64), _as.default_eps(jnp.float64)
+    sq = jax.jit(jax.vmap(lambda P, q, G, h: _as._scale(jnp.sqrt(P), q, G, h, is_eq)))(
+        P, q, G, h)
+    kw = dict(eps=eps, tol=tol, max_pivots=_as.default_max_iter(m, 0) // 2)
+
+    def per_lane(fn):
+        def run(H, c):
+            return fn(H, c, is_eq, jnp.zeros((m,), bool), **kw)
+        return jax.vmap(run)
+
+    def explicit(H, c):
+        return principal_pivoting_batch(H, c, is_eq, jnp.zeros(c.shape, bool), **kw)
+
+    def batch_last(H, c):
+        pr = principal_pivoting_bl(jnp.transpose(H, (1, 2, 0)), c.T, is_eq,
+                                   jnp.zeros(c.T.shape, bool), **kw)
+        return PivotResult(pr.w.T, pr.basis.T, jnp.transpose(pr.T, (2, 0, 1)),
+                           pr.iterations, pr.done)
+
+    variants = {"library": per_lane(_pivot.principal_pivoting),
+                "carried": per_lane(principal_pivoting2),
+                "batch_explicit": explicit, "batch_last": batch_last}
+
+    def chunked(fn, chunk):
+        @jax.jit
+        def g(H, c):
+            out = lax.map(lambda a: fn(*a), (H.reshape((B // chunk, chunk, m, m)),
+                                             c.reshape((B // chunk, chunk, m))))
+            return jax.tree_util.tree_map(lambda x: x.reshape((B,) + x.shape[2:]), out)
+        return g
+
+    res = dict(batch=B, n=int(q.shape[1]), m=int(m), devices=[str(d) for d in jax.devices()],
+               load_avg=os.getloadavg(), results={})
+    for chunk in (32, 128):
+        fns = {k: chunked(v, chunk) for k, v in variants.items()}
+        ref = fns["library"](sq.H, sq.c)
+        for name, f in fns.items():  # answers first: the same pivots, bit for bit
+            out = f(sq.H, sq.c)
+            same = all(bool(jnp.all(a == b)) for a, b in zip(out, ref, strict=True))
+            if not same:
+                raise SystemExit(f"{name} (chunk {chunk}) differs from the library kernel")
+        times = {k: [] for k in fns}
+        for _ in range(5):  # interleaved, so that machine noise hits all variants alike
+            for name, f in fns.items():
+                t = time.perf_counter()
+                jax.block_until_ready(f(sq.H, sq.c))
+                times[name].append(time.perf_counter() - t)
+        base = min(times["library"])
+        for name, ts in times.items():
+            r = dict(chunk=chunk, us_per_qp=min(ts) / B * 1e6, ratio_to_library=min(ts) / base)
+            res["results"].setdefault(name, []).append(r)
+            print(f"chunk {chunk:4d} {name:15s} {r['us_per_qp']:.3f} us/QP  "
+                  f"x{r['ratio_to_library']:.2f} of the library kernel")
+    with open(os.path.join(args.out, "pivot_kernels.json"), "w") as f:
+        json.dump(res, f, indent=1)
+    print("wrote", os.path.join(args.out, "pivot_kernels.json"))
+
+
+if __name__ == "__main__":
+    main()
