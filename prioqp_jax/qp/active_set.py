@@ -469,15 +469,17 @@ def _prefer_qr(sq: ScaledQP, w, tol, default, pred):
 
 
 def _refine_face(sq: ScaledQP, w, eps, tol):
-    """The better (smaller scaled KKT error) of :func:`polish` and :func:`face_solve`
-    (in float32 the QR point whenever it is within ``5 tol``: it is the more accurate one)."""
+    """The better (smaller scaled KKT error) of :func:`polish` and :func:`face_solve`; in
+    float32 the QR point whenever it is within ``5 tol`` (it is the more accurate one)."""
     zp, wp, ep = polish(sq, w, eps, steps=_POLISH_STEPS)
-    if _low_precision(w.dtype):
-        zp, wp, ep = _prefer_qr(sq, wp, tol, (zp, wp, ep), jnp.ones((), bool))
-    # (the QRs only where polish did not reach tol: most safeguarded solves end here)
-    zf, wf, ef = _run_if(ep > tol, lambda: face_solve(sq, wp, tol), (zp, wp, ep))
+    # (the QRs only where polish did not reach tol, or in float32: most safeguarded float64
+    # solves end here)
+    need_qr = (ep > tol) | _low_precision(w.dtype)
+    zf, wf, ef = _run_if(need_qr, lambda: face_solve(sq, wp, tol), (zp, wp, ep))
     better = ef < ep
-    return jnp.where(better, zf, zp), jnp.where(better, wf, wp), jnp.minimum(ef, ep)
+    if _low_precision(w.dtype):
+        better = better | (ef <= 5 * tol)
+    return jnp.where(better, zf, zp), jnp.where(better, wf, wp), jnp.where(better, ef, ep)
 
 
 # --------------------------------------------------------------------------------------------
@@ -576,18 +578,18 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
         pr = _pivot.principal_pivoting(sq.H, sq.c, is_eq, W0, eps=eps, tol=tol,
                                        max_pivots=max_iter // 2)
         zt_f, w_f, err_f = _pivot.tableau_polish(sq.C, sq.qt, sq.c - sq.Cq, is_eq, pr)
-        ill = jnp.zeros((), bool)
+        w_f = jnp.where(jnp.isfinite(w_f), w_f, 0.0)
+        needs_qr = jnp.zeros((), bool)
         if _low_precision(dtype):
             face = pr.basis[:, None] & pr.basis[None, :]
             ill = jnp.max(jnp.where(face, jnp.abs(pr.T), 0.0)) > _ILL_CONDITIONED_FACE
-            if not defer_qr:
-                zt_f, w_f, err_f = _prefer_qr(sq, jnp.where(jnp.isfinite(w_f), w_f, 0.0), tol,
-                                              (zt_f, w_f, err_f), ill)
-                ill = jnp.zeros((), bool)
+            if defer_qr:
+                needs_qr = ill
+            else:
+                zt_f, w_f, err_f = _prefer_qr(sq, w_f, tol, (zt_f, w_f, err_f), ill)
         # Certified with a margin (the final status allows 50 tol): the tableau accumulates
         # rounding, so borderline points get the safeguarded refinement below.
         fast = pr.done & (err_f <= 5 * tol) & jnp.all(jnp.isfinite(zt_f))
-        w_f = jnp.where(jnp.isfinite(w_f), w_f, 0.0)
         if fallback:
             w, it, conv, infeas = dual_active_set(
                 sq.H, sq.c, sq.Cq, is_eq, w_f, is_eq | (w_f > 0), eps=eps, tol=tol,
@@ -599,7 +601,7 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
             zt, w, perr, it, conv = zt_f, w_f, err_f, pr.iterations, fast
             infeas = jnp.zeros((), bool)
             stage = jnp.where(good & ~fast, NEEDS_SAFEGUARD,
-                              jnp.where(good & ill, NEEDS_QR, DONE)).astype(jnp.int32)
+                              jnp.where(good & needs_qr, NEEDS_QR, DONE)).astype(jnp.int32)
         zt = zt * sq.sigma
 
     if P.ndim == 1:
