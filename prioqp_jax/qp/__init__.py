@@ -16,7 +16,7 @@ import numpy as np
 
 from prioqp_jax.qp import active_set as _as
 from prioqp_jax.qp.batch import _batched_forward, solve_qp_batch
-from prioqp_jax.qp.chunks import DEFAULT_CHUNK
+from prioqp_jax.qp.chunks import DEFAULT_CHUNK, with_batch_rule
 from prioqp_jax.qp.diff import differentiable as _differentiable
 from prioqp_jax.qp.solution import QPSolution, QPStatus, cold_start
 
@@ -163,22 +163,17 @@ def _solve(P, q, G, h, A, b, y0_ineq, y0_eq, *, method, warm, max_iter, tol):
     # jitted so that eager calls run as one compiled program (inlined under an outer jit).
     eps = _as.default_eps(q.dtype)
     if method == "active_set":
-        @jax.custom_batching.custom_vmap
-        def forward(P, q, G, h, A, b, yi, ye):
+        def single(P, q, G, h, A, b, yi, ye):
             return _as.solve_active_set(P, q, G, h, A, b, yi, ye, warm,
                                         max_iter=max_iter, tol=tol, eps=eps)
 
-        @forward.def_vmap
-        def _forward_batched(axis_size, in_batched, *args):
-            # Under vmap: the fast path on every lane, in chunks as in solve_qp_batch (one
-            # chunk for a whole 4,096-team closed loop made every lane wait for the slowest
-            # QP at each step: 13k -> 19k team-steps/s), then the safeguarded path on the
-            # lanes it could not certify only (gathered), instead of on the whole batch.
-            args = [x if bat else jnp.broadcast_to(x, (axis_size,) + x.shape)
-                    for x, bat in zip(args, in_batched, strict=True)]
-            sol = _batched_forward(*args, warm=warm, max_iter=max_iter, tol=tol, eps=eps,
-                                   chunk=min(axis_size, DEFAULT_CHUNK))
-            return sol, jax.tree_util.tree_map(lambda _: True, sol)
+        # Under vmap: the fast path on every lane, in chunks as in solve_qp_batch (one
+        # chunk for a whole 4,096-team closed loop made every lane wait for the slowest QP
+        # at each step: 13k -> 19k team-steps/s), then the safeguarded path on the lanes it
+        # could not certify only (gathered), instead of on the whole batch.
+        forward = with_batch_rule(single, partial(
+            _batched_forward, warm=warm, max_iter=max_iter, tol=tol, eps=eps,
+            chunk=DEFAULT_CHUNK))
 
         fn = _differentiable(forward, eps=eps, act_tol=0.0)
     else:

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["DEFAULT_CHUNK", "chunked", "chunked_vmap"]
+__all__ = ["DEFAULT_CHUNK", "chunked", "chunked_vmap", "with_batch_rule"]
 
 DEFAULT_CHUNK = 32
 
@@ -41,24 +41,27 @@ def chunked(batched_fn, args, chunk):
     return jax.tree_util.tree_map(lambda x: x.reshape((nch * chunk,) + x.shape[2:])[:B], out)
 
 
-def chunked_vmap(fn, chunk: int = DEFAULT_CHUNK):
-    """``fn`` (one problem) whose ``vmap`` runs in chunks of ``chunk`` lanes.
+def with_batch_rule(fn, batched_fn):
+    """``fn`` (one problem) whose ``vmap`` calls ``batched_fn`` instead.
 
-    A ``jax.custom_batching.custom_vmap`` rule: unbatched arguments are broadcast, the batch
-    is processed by :func:`chunked`. Reverse-mode differentiation through the result is not
-    supported (it is used where a ``custom_vjp`` already defines the derivative).
+    A ``jax.custom_batching.custom_vmap`` rule: unbatched arguments are broadcast to the
+    batch, ``batched_fn`` maps the leading batch axis of every argument, and every output is
+    batched. Reverse-mode differentiation through the result is not supported (it is used
+    where a ``custom_vjp`` defines the derivative).
     """
-
-    @jax.custom_batching.custom_vmap
-    def f(*args):
-        return fn(*args)
+    f = jax.custom_batching.custom_vmap(fn)
 
     @f.def_vmap
     def _rule(axis_size, in_batched, *args):
         args = jax.tree_util.tree_map(
             lambda x, bat: x if bat else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
             args, tuple(in_batched))
-        out = chunked(jax.vmap(fn), args, chunk)
+        out = batched_fn(*args)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return f
+
+
+def chunked_vmap(fn, chunk: int = DEFAULT_CHUNK):
+    """``fn`` (one problem) whose ``vmap`` runs in chunks of ``chunk`` lanes (:func:`chunked`)."""
+    return with_batch_rule(fn, lambda *args: chunked(jax.vmap(fn), args, chunk))
