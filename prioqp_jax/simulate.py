@@ -153,7 +153,7 @@ def check_scenario(scenario: Scenario, config: SimConfig, in_axes=None) -> None:
         if batch_size(scenario, in_axes) < 1:
             raise ValueError("scenario must hold at least one team (B >= 1)")
         one = team_view(scenario, in_axes)
-    if jnp.ndim(one.x0) != 1 or jnp.shape(one.x0)[0] != n:
+    elif x0.ndim != 1 or x0.shape[0] != n:
         raise ValueError(f"scenario.x0 must have shape (n,) with n = {n}, got {x0.shape}")
     M = len(one.tasks)
     if M < 1:
