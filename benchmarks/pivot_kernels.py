@@ -38,6 +38,17 @@ from prioqp_jax.qp.pivot import PivotResult  # noqa: E402
 from prioqp_jax.qp.problems import controller_family  # noqa: E402
 
 
+def _selection_key(v, basis, tried, forced, is_eq, rule_due, tol, big):
+    """The library's pivot rule as one key per index, shared by the three variants: forced
+    (warm-start / equality) pivots first (``-inf``, least index wins the tie), then the most
+    negative infeasible entry, or after ``k`` rule pivots (``rule_due`` False) the least
+    infeasible index (all ``-big``); ``+inf`` where nothing is due. Arguments broadcast
+    (per lane, ``(C, k)`` or ``(k, C)``)."""
+    cand = jnp.where(is_eq & basis, jnp.inf, v)
+    rule = jnp.where(rule_due, jnp.maximum(cand, -big), -big)
+    return jnp.where(forced & ~tried, -jnp.inf, jnp.where(cand < -tol, rule, jnp.inf))
+
+
 class _S2(NamedTuple):
     T: jax.Array
     v: jax.Array
@@ -77,11 +88,7 @@ def principal_pivoting2(H, c, is_eq, W0, *, eps, tol, max_pivots):
     big = jnp.finfo(dtype).max
 
     def select(v, diag, basis, tried, it):
-        rem = forced & ~tried
-        cand = jnp.where(is_eq & basis, jnp.inf, v)
-        infeasible = cand < -tol
-        rule = jnp.where(it < k, jnp.maximum(cand, -big), -big)
-        key = jnp.where(rem, -jnp.inf, jnp.where(infeasible, rule, jnp.inf))
+        key = _selection_key(v, basis, tried, forced, is_eq, it < k, tol, big)
         kmin, kk, vk, pk, ink = _pick2(key, v, diag, basis)
         return kk, kmin, vk, pk, ink
 
@@ -152,11 +159,7 @@ def principal_pivoting_batch(H, c, is_eq, W0, *, eps, tol, max_pivots):
     eqf = is_eq[None, :]
 
     def select(v, diag, basis, tried, it):
-        rem = forced & ~tried
-        cand = jnp.where(eqf & basis, jnp.inf, v)
-        infeasible = cand < -tol
-        rule = jnp.where(it[:, None] < k, jnp.maximum(cand, -big), -big)
-        key = jnp.where(rem, -jnp.inf, jnp.where(infeasible, rule, jnp.inf))
+        key = _selection_key(v, basis, tried, forced, eqf, it[:, None] < k, tol, big)
         kmin, kk, picked = _pick3(key, jnp.stack([v, diag, basis.astype(dtype)], axis=1))
         return kmin, kk, picked
 
@@ -250,11 +253,7 @@ def principal_pivoting_bl(H, c, is_eq, W0, *, eps, tol, max_pivots):
     big = jnp.finfo(dtype).max
 
     def select(v, diag, basis, tried, it):
-        rem = forced & ~tried
-        cand = jnp.where(eqc & basis, jnp.inf, v)
-        infeasible = cand < -tol
-        rule = jnp.where(it[None, :] < k, jnp.maximum(cand, -big), -big)
-        key = jnp.where(rem, -jnp.inf, jnp.where(infeasible, rule, jnp.inf))
+        key = _selection_key(v, basis, tried, forced, eqc, it[None, :] < k, tol, big)
         return _pick4(key, v, diag, basis)
 
     def active(st):
