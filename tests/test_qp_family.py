@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 from prioqp_jax import QPStatus, solve_qp
-from prioqp_jax.qp.problems import compare_to_reference, controller_family, reference_solve
+from prioqp_jax.qp.problems import (
+    QPBatch,
+    compare_to_reference,
+    controller_family,
+    float32_sensitivity,
+    reference_solve,
+)
 
 _solve = jax.jit(jax.vmap(solve_qp))
 
@@ -167,3 +173,25 @@ def test_float32_full_l_range_within_1em4():
     print("float32, l in [1e-6, 0.5]:", {k: v for k, v in r.items() if k not in ("errs", "bad")})
     assert r["agree"] >= 0.995 * r["n"], r
     assert r["max_err"] <= 1e-3, r
+
+
+def test_float32_misses_are_within_the_problems_float32_sensitivity():
+    # The few float32 errors above 1e-4 must be no larger than what float32 itself allows:
+    # the exact solution's change under data perturbations at float32's unit roundoff
+    # (float32_sensitivity: rows ~ l apart with slacks ~ l |delta| move by ~u/l). The
+    # benchmark's 1,000-problem sample (3 such misses, err/sensitivity 0.44-0.98) and
+    # problems 4,000-4,999 of seed 1, where two points violated rows with coefficients ~l by
+    # ~1e-5 (err/sensitivity 70 and 223) under the former float32 tolerance 2e-6.
+    a = controller_family(np.random.default_rng(0), 1000, 6, 4, repeat=0)
+    b = controller_family(np.random.default_rng(1), 5000, 6, 4, repeat=0)
+    batch = QPBatch(*[np.concatenate([x, y[4000:]]) for x, y in zip(a, b, strict=True)])
+    sol = _solve(*[jnp.asarray(x, jnp.float32) for x in batch])
+    r = compare_to_reference(batch, np.asarray(sol.z, np.float64), np.asarray(sol.status),
+                             tol=1e-4)
+    assert r["flagged"] == 0 and r["ref_failed"] == 0, r
+    assert r["agree"] >= 0.995 * r["n"], r
+    rng = np.random.default_rng(0)
+    for k in np.flatnonzero(r["errs"] > 1e-4):
+        s = float32_sensitivity(batch.P[k], batch.q[k], batch.G[k], batch.h[k], rng)
+        print(f"problem {k}: error {r['errs'][k]:.2e}, float32 sensitivity {s:.2e}")
+        assert r["errs"][k] <= 2 * s, (k, r["errs"][k], s)

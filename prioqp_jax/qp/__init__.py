@@ -111,7 +111,7 @@ def solve_qp(P, q, G, h, A=None, b=None, *, method: str = "active_set",
             finishes in one or two iterations).
         max_iter: iteration cap (static). Default ``3 (m + p) + 20`` (active set), 4000 (osqp).
         tol: KKT tolerance on the scaled problem (rows of unit norm, data of order 1).
-            Default 1e-13 (float64) / 2e-6 (float32) for the active set, 1e-6 / 1e-4 for osqp.
+            Default 1e-13 (float64) / 1e-6 (float32) for the active set, 1e-6 / 1e-4 for osqp.
 
     Returns:
         :class:`QPSolution` with ``z (n,)``, ``y_ineq (m,) >= 0``, ``y_eq (p,)``, ``status``,

@@ -59,8 +59,12 @@ from prioqp_jax.qp import pivot as _pivot
 from prioqp_jax.qp.solution import QPSolution, QPStatus
 
 # Proximal regularization (relative to the unit-diagonal dual Hessian) and refinement steps.
+# The float32 tolerance is ~17 unit roundoffs: a scaled violation of tol on a row whose other
+# coefficients are ~l (priority rows) moves z by ~tol / l, and with 2e-6 that was up to
+# 5.6e-4 on problems whose float32 sensitivity is ~1e-5 (tests/test_qp_family.py,
+# 1e-6 costs ~6 % float32 throughput).
 _EPS = {jnp.dtype("float64"): 1e-12, jnp.dtype("float32"): 1e-5}
-_TOL = {jnp.dtype("float64"): 1e-13, jnp.dtype("float32"): 2e-6}
+_TOL = {jnp.dtype("float64"): 1e-13, jnp.dtype("float32"): 1e-6}
 _REFINE = 3
 # Primal refinement steps after the safeguarded loop. It only runs on the rare problems the
 # fast path could not certify, typically faces with nearly dependent rows where each step
@@ -70,7 +74,7 @@ _POLISH_STEPS = 10
 
 def default_tol(dtype) -> float:
     """Default KKT tolerance (on the scaled problem) for ``dtype``."""
-    return _TOL.get(jnp.dtype(dtype), 1e-13 if jnp.dtype(dtype).itemsize >= 8 else 2e-6)
+    return _TOL.get(jnp.dtype(dtype), 1e-13 if jnp.dtype(dtype).itemsize >= 8 else 1e-6)
 
 
 def default_eps(dtype) -> float:

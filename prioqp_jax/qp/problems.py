@@ -160,6 +160,50 @@ def reference_solve(P, q, G, h, A=None, b=None, solver="daqp"):
     return x, True
 
 
+def relative_error(z, x):
+    """``|z - x|_inf / max(1, |x|_inf)`` along the last axis (the error metric of the tests and
+    the benchmarks: relative to the solution's scale, absolute below 1)."""
+    z, x = np.asarray(z, np.float64), np.asarray(x, np.float64)
+    return np.abs(z - x).max(axis=-1) / np.maximum(1.0, np.abs(x).max(axis=-1))
+
+
+def float32_sensitivity(P, q, G, h, rng, x=None, samples=16):
+    """How far the exact solution of one problem moves when its data are perturbed at
+    float32's unit roundoff ``u = 2^-24``, normwise per row (what a backward-stable float32
+    solver is allowed: the exact solution of a nearby problem).
+
+    Each draw perturbs every entry of a nonzero row ``G_i`` (zeros included) by
+    ``u |G_i|_2 N(0, 1)``, ``h_i`` by ``u max(|h_i|, |G_i|_2) N(0, 1)``, ``P`` by a relative
+    ``u N(0, 1)`` and ``q`` by ``u |q|_inf N(0, 1)`` (all-zero padding rows stay zero), and
+    solves the perturbed problem in float64 with DAQP (:func:`reference_solve`).
+
+    Args:
+        P: ``(n,)`` diagonal Hessian. q: ``(n,)``. G: ``(m, n)``. h: ``(m,)``.
+        rng: ``numpy.random.Generator``. x: the unperturbed reference solution (solved here
+            if None). samples: number of random draws.
+
+    Returns:
+        The largest :func:`relative_error` of a perturbed solution to ``x`` over the draws (a
+        lower bound on the worst case; perturbed problems DAQP does not solve are skipped).
+    """
+    u = 2.0 ** -24
+    P, q, G, h = (np.asarray(a, np.float64) for a in (P, q, G, h))
+    if x is None:
+        x, _ = reference_solve(P, q, G, h)
+    rn = np.linalg.norm(G, axis=1)
+    live = (rn > 0).astype(np.float64)
+    worst = 0.0
+    for _ in range(samples):
+        Gp = G + u * (rn * live)[:, None] * rng.standard_normal(G.shape)
+        hp = h + u * np.maximum(np.abs(h), rn) * live * rng.standard_normal(h.shape)
+        Pp = P * (1.0 + u * rng.standard_normal(P.shape))
+        qp = q + u * np.abs(q).max(initial=0.0) * rng.standard_normal(q.shape)
+        xp, ok = reference_solve(Pp, qp, Gp, hp)
+        if ok:
+            worst = max(worst, float(relative_error(xp, x)))
+    return worst
+
+
 def _objective_ld(P, q, z):
     L = np.longdouble
     z = z.astype(L)
