@@ -1,4 +1,4 @@
-"""Pivot-kernel variants: three rewrites of the principal-pivoting loop, side by side.
+"""Pivot-kernel variants: four rewrites of the principal-pivoting loop, side by side.
 
 A record of what did *not* pay off (benchmarks/README_qp.md, "What did not pay off"): each
 variant makes exactly the same pivots as :func:`prioqp_jax.qp.pivot.principal_pivoting`
@@ -9,7 +9,10 @@ variant makes exactly the same pivots as :func:`prioqp_jax.qp.pivot.principal_pi
 * ``batch_explicit``: the chunk's loop written over an explicit batch axis instead of as a
   vmapped ``while_loop`` (8 kernels per pivot instead of ~25);
 * ``batch_last``: batch-last layout ``(k, k, chunk)`` with the reductions over the k rows
-  unrolled into elementwise operations across lanes.
+  unrolled into elementwise operations across lanes;
+* ``augmented``: the per-index state as extra rows of the tableau, so that one reduction
+  extracts the pivot column with the pivot, ``v_kk`` and its side, and the selection as two
+  plain reductions (about 7 kernels per pivot).
 
 Run: ``python benchmarks/pivot_kernels.py --out results/benchmarks`` (one process, float64,
 the paper family's scaled dual Hessians, B = 32,768, chunks of 32 and 128); writes
@@ -39,7 +42,7 @@ from prioqp_jax.qp.problems import controller_family  # noqa: E402
 
 
 def _selection_key(v, basis, tried, forced, is_eq, rule_due, tol, big):
-    """The library's pivot rule as one key per index, shared by the three variants: forced
+    """The library's pivot rule as one key per index, shared by the variants: forced
     (warm-start / equality) pivots first (``-inf``, least index wins the tie), then the most
     negative infeasible entry, or after ``k`` rule pivots (``rule_due`` False) the least
     infeasible index (all ``-big``); ``+inf`` where nothing is due. Arguments broadcast
@@ -295,6 +298,79 @@ def principal_pivoting_bl(H, c, is_eq, W0, *, eps, tol, max_pivots):
     return PivotResult(w=w, basis=st.basis, T=st.T, iterations=st.it, done=done)
 
 
+class _S5(NamedTuple):
+    A: jax.Array      # (C, k + 4, k): the tableau's k rows, then diag, v, basis, tried
+    cnt: jax.Array    # (C, 3) int32: it, total, broken
+    kk: jax.Array     # (C,) next pivot (k: none this step)
+    due: jax.Array    # (C,) a pivot is due, caps ignored
+
+
+def principal_pivoting_aug(H, c, is_eq, W0, *, eps, tol, max_pivots):
+    """Variant ``augmented``: H (C,k,k), c (C,k), is_eq (k,), W0 (C,k) bool.
+
+    The per-index state (diagonal, v, basis, tried) rides as four extra rows of the
+    tableau, so one reduction extracts column ``kk`` of the tableau and, in the same pass,
+    the pivot, ``v_kk`` and its side; the selection is two plain reductions (min key, then
+    its least index) instead of a variadic one. About 7 kernels per pivot instead of ~15.
+    """
+    C, k = c.shape
+    dtype = c.dtype
+    iota = jnp.arange(k, dtype=jnp.int32)
+    T0 = H + eps * jnp.eye(k, dtype=dtype)
+    eqf = jnp.broadcast_to(is_eq, (C, k))
+    forced = eqf | W0
+    tiny = 0.1 * eps
+    big = jnp.finfo(dtype).max
+    DI, V, BA, TR = k, k + 1, k + 2, k + 3
+
+    def select(A, cnt):
+        it, total, broken = cnt[:, 0], cnt[:, 1], cnt[:, 2] > 0
+        key = _selection_key(A[:, V], A[:, BA] > 0, A[:, TR] > 0, forced, eqf,
+                             (it < k)[:, None], tol, big)
+        kmin = jnp.min(key, axis=1)
+        kk = jnp.min(jnp.where(key == kmin[:, None], iota, k), axis=1)
+        by_force = kmin == -jnp.inf
+        act = (kmin < jnp.inf) & ~broken & (by_force | (it < max_pivots)) & (
+            total < max_pivots + k)
+        return jnp.where(act, kk, k), kmin < jnp.inf
+
+    def body(st):
+        A, cnt = st.A, st.cnt
+        eb = iota == st.kk[:, None]  # all False on lanes without a pivot
+        lane = st.kk < k
+        e = eb.astype(dtype)
+        x = jnp.sum(A * e[:, None, :], axis=2)  # column kk of every row of A
+        col, piv, vk, ink = x[:, :k], x[:, DI], x[:, V], x[:, BA] > 0
+        ok = jnp.isfinite(piv) & (piv > tiny)
+        ipa = jnp.where(ok & lane, 1.0 / jnp.where(ok, piv, 1.0), 0.0)
+        basis, tried = A[:, BA] > 0, A[:, TR] > 0
+        sgn = jnp.where(basis == ink[:, None], 1.0, -1.0).astype(dtype)
+        rho = jnp.where(eb, -ipa[:, None], sgn * col * ipa[:, None])
+        u = col + e
+        T = jnp.where(eb[:, None, :], -e[:, :, None], A[:, :k]) - u[:, :, None] * rho[:, None, :]
+        diag = jnp.where(eb, -1.0, A[:, DI]) - u * rho
+        a = (vk * ipa)[:, None]
+        v = jnp.where(eb, -a, A[:, V] - col * a)
+        meta = jnp.stack([diag, v, jnp.where(eb, 1.0 - A[:, BA], A[:, BA]),
+                          jnp.where(eb & forced, 1.0, A[:, TR])], axis=1)
+        by_force = jnp.any(eb & forced & ~tried, axis=1)
+        cnt = cnt + jnp.stack([lane & ~by_force, lane, lane & ~ok & (cnt[:, 2] == 0)],
+                              axis=1).astype(jnp.int32)
+        A = jnp.concatenate([T, meta], axis=1)
+        return _S5(A, cnt, *select(A, cnt))
+
+    z = jnp.zeros((C, k), dtype)
+    A0 = jnp.concatenate([T0, jnp.stack([jnp.diagonal(T0, axis1=1, axis2=2), c, z, z],
+                                        axis=1)], axis=1)
+    cnt0 = jnp.zeros((C, 3), jnp.int32)
+    st = lax.while_loop(lambda st: jnp.any(st.kk < k), body, _S5(A0, cnt0, *select(A0, cnt0)))
+    v, basis = st.A[:, V], st.A[:, BA] > 0
+    done = ~st.due & (st.cnt[:, 2] == 0) & jnp.all(jnp.isfinite(v), axis=1)
+    w = jnp.where(basis, v, 0.0)
+    w = jnp.where(eqf, w, jnp.maximum(w, 0.0))
+    return PivotResult(w=w, basis=basis, T=st.A[:, :k], iterations=st.cnt[:, 0], done=done)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="results/benchmarks/")
@@ -325,9 +401,12 @@ def main():
         return PivotResult(pr.w.T, pr.basis.T, jnp.transpose(pr.T, (2, 0, 1)),
                            pr.iterations, pr.done)
 
+    def augmented(H, c):
+        return principal_pivoting_aug(H, c, is_eq, jnp.zeros(c.shape, bool), **kw)
+
     variants = {"library": per_lane(_pivot.principal_pivoting),
                 "carried": per_lane(principal_pivoting2),
-                "batch_explicit": explicit, "batch_last": batch_last}
+                "batch_explicit": explicit, "batch_last": batch_last, "augmented": augmented}
 
     def chunked(fn, chunk):
         @jax.jit

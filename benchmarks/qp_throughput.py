@@ -37,7 +37,12 @@ import numpy as np  # noqa: E402
 jax.config.update("jax_enable_x64", True)  # the benchmark is a script, not library code
 
 from prioqp_jax.qp import solve_qp, solve_qp_batch  # noqa: E402
-from prioqp_jax.qp.problems import controller_family, reference_solve  # noqa: E402
+from prioqp_jax.qp.problems import (  # noqa: E402
+    controller_family,
+    float32_sensitivity,
+    reference_solve,
+    relative_error,
+)
 
 
 def log(*a):
@@ -60,10 +65,6 @@ def timeit(fn, *args, reps=3, min_time=0.5):
                 break
         best = min(best, el / n)
     return first, best
-
-
-def rel_err(z, x):
-    return np.abs(z - x).max(axis=-1) / np.maximum(1.0, np.abs(x).max(axis=-1))
 
 
 def main():
@@ -185,7 +186,7 @@ def main():
     }
     for name, f in cand.items():
         Z = f()
-        e = rel_err(Z, X[:len(Z)])[ok[:len(Z)]]
+        e = relative_error(Z, X[:len(Z)])[ok[:len(Z)]]
         tol = 1e-4 if "f32" in name else 1e-8
         res["agreement"][name] = {"max_rel_err": float(np.max(e)), "n": int(len(e)),
                                   "within_1e-8": int(np.sum(e <= 1e-8)),
@@ -193,17 +194,32 @@ def main():
                                   "within_1e-3": int(np.sum(e <= 1e-3))}
         log(f"  {name:18s} max rel err {np.max(e):.2e}; within 1e-8: {np.sum(e <= 1e-8)}/{len(e)},"
             f" 1e-4: {np.sum(e <= 1e-4)}, 1e-3: {np.sum(e <= 1e-3)} (own target {tol:g})")
+        if "f32" in name:
+            # float32 misses next to what float32 allows: the exact solution's change under
+            # data perturbations at float32's unit roundoff (see float32_sensitivity)
+            idx = np.flatnonzero(ok[:len(Z)])
+            misses = []
+            for j, ej in zip(idx[e > 1e-4], e[e > 1e-4], strict=True):
+                s = float32_sensitivity(fam.P[j], fam.q[j], fam.G[j], fam.h[j],
+                                        np.random.default_rng(j), x=X[j])
+                misses.append(dict(problem=int(j), rel_err=float(ej), float32_sensitivity=s))
+                log(f"    problem {j}: error {misses[-1]['rel_err']:.2e}, "
+                    f"float32 sensitivity {s:.2e}")
+            res["agreement"][name]["misses_1e-4"] = misses
+            res["agreement"][name]["within_1e-4_or_2x_sensitivity"] = int(
+                np.sum(e <= 1e-4) + sum(m["rel_err"] <= 2 * m["float32_sensitivity"]
+                                        for m in misses))
     Zq = []
     for k in range(n_check):
         keep = np.any(fam.G[k] != 0, axis=1)
         Zq.append(quadprog.solve_qp(np.diag(fam.P[k]), -fam.q[k], -fam.G[k][keep].T,
                                     -fam.h[k][keep])[0])
-    e = rel_err(np.array(Zq), X)[ok]
+    e = relative_error(np.array(Zq), X)[ok]
     res["agreement"]["quadprog_loop"] = dict(max_rel_err=float(e.max()), n=int(len(e)))
     log(f"  quadprog_loop      max rel err {e.max():.2e}")
     Zo = []
     osqp_loop(0, n_check, Zo)
-    e = rel_err(np.array(Zo), X)[ok]
+    e = relative_error(np.array(Zo), X)[ok]
     res["agreement"]["osqp_loop"] = dict(max_rel_err=float(e.max()), n=int(len(e)))
     log(f"  osqp_loop          max rel err {e.max():.2e}")
 
