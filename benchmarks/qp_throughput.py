@@ -200,8 +200,7 @@ def main():
             idx = np.flatnonzero(ok[:len(Z)])
             misses = []
             for j, ej in zip(idx[e > 1e-4], e[e > 1e-4], strict=True):
-                s = float32_sensitivity(fam.P[j], fam.q[j], fam.G[j], fam.h[j],
-                                        np.random.default_rng(j), x=X[j])
+                s = float32_sensitivity(fam.P[j], fam.q[j], fam.G[j], fam.h[j], x=X[j])
                 misses.append(dict(problem=int(j), rel_err=float(ej), float32_sensitivity=s))
                 log(f"    problem {j}: error {misses[-1]['rel_err']:.2e}, "
                     f"float32 sensitivity {s:.2e}")

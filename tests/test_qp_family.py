@@ -190,8 +190,7 @@ def test_float32_misses_are_within_the_problems_float32_sensitivity():
                              tol=1e-4)
     assert r["flagged"] == 0 and r["ref_failed"] == 0, r
     assert r["agree"] >= 0.995 * r["n"], r
-    rng = np.random.default_rng(0)
     for k in np.flatnonzero(r["errs"] > 1e-4):
-        s = float32_sensitivity(batch.P[k], batch.q[k], batch.G[k], batch.h[k], rng)
+        s = float32_sensitivity(batch.P[k], batch.q[k], batch.G[k], batch.h[k])
         print(f"problem {k}: error {r['errs'][k]:.2e}, float32 sensitivity {s:.2e}")
         assert r["errs"][k] <= 2 * s, (k, r["errs"][k], s)

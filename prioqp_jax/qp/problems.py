@@ -167,40 +167,46 @@ def relative_error(z, x):
     return np.abs(z - x).max(axis=-1) / np.maximum(1.0, np.abs(x).max(axis=-1))
 
 
-def float32_sensitivity(P, q, G, h, rng, x=None, samples=16):
-    """How far the exact solution of one problem moves when its data are perturbed at
-    float32's unit roundoff ``u = 2^-24``, normwise per row (what a backward-stable float32
-    solver is allowed: the exact solution of a nearby problem).
+def float32_sensitivity(P, q, G, h, x=None):
+    """How far the exact solution of one problem moves when one datum is perturbed at
+    float32's unit roundoff ``u = 2^-24``, normwise per row (a backward-stable float32 solver
+    returns the exact solution of a problem that near).
 
-    Each draw perturbs every entry of a nonzero row ``G_i`` (zeros included) by
-    ``u |G_i|_2 N(0, 1)``, ``h_i`` by ``u max(|h_i|, |G_i|_2) N(0, 1)``, ``P`` by a relative
-    ``u N(0, 1)`` and ``q`` by ``u |q|_inf N(0, 1)`` (all-zero padding rows stay zero), and
-    solves the perturbed problem in float64 with DAQP (:func:`reference_solve`).
+    Deterministic: every datum in turn, by ``+-`` its allowance, solved in float64 with DAQP
+    (:func:`reference_solve`): each entry of a nonzero row ``G_i`` (zeros included) by
+    ``u |G_i|_2``, ``h_i`` by ``u max(|h_i|, |G_i|_2)``, ``P_j`` by ``u P_j``, ``q_j`` by
+    ``u |q|_inf`` (all-zero padding rows are no constraints and stay zero). One datum at a
+    time, because on the priority rows (coefficients ~l) the effects of simultaneous random
+    perturbations largely cancel: the largest single move is the sharper lower bound.
 
     Args:
         P: ``(n,)`` diagonal Hessian. q: ``(n,)``. G: ``(m, n)``. h: ``(m,)``.
-        rng: ``numpy.random.Generator``. x: the unperturbed reference solution (solved here
-            if None). samples: number of random draws.
+        x: the unperturbed reference solution (solved here if None).
 
     Returns:
-        The largest :func:`relative_error` of a perturbed solution to ``x`` over the draws (a
-        lower bound on the worst case; perturbed problems DAQP does not solve are skipped).
+        The largest :func:`relative_error` of a perturbed solution to ``x``: a lower bound
+        on the worst case over the normwise ball (``2 (m n + m + 2 n)`` solves; perturbed
+        problems DAQP does not solve are skipped).
     """
     u = 2.0 ** -24
     P, q, G, h = (np.asarray(a, np.float64) for a in (P, q, G, h))
     if x is None:
         x, _ = reference_solve(P, q, G, h)
     rn = np.linalg.norm(G, axis=1)
-    live = (rn > 0).astype(np.float64)
+    data = dict(P=P, q=q, G=G, h=h)
+    allowance = dict(P=u * np.abs(P), q=np.full(q.shape, u * np.abs(q).max(initial=0.0)),
+                     G=u * np.broadcast_to(rn[:, None], G.shape),
+                     h=u * np.maximum(np.abs(h), rn) * (rn > 0))
     worst = 0.0
-    for _ in range(samples):
-        Gp = G + u * (rn * live)[:, None] * rng.standard_normal(G.shape)
-        hp = h + u * np.maximum(np.abs(h), rn) * live * rng.standard_normal(h.shape)
-        Pp = P * (1.0 + u * rng.standard_normal(P.shape))
-        qp = q + u * np.abs(q).max(initial=0.0) * rng.standard_normal(q.shape)
-        xp, ok = reference_solve(Pp, qp, Gp, hp)
-        if ok:
-            worst = max(worst, float(relative_error(xp, x)))
+    for name, a in allowance.items():
+        for idx in zip(*np.nonzero(a), strict=True):
+            for sign in (1.0, -1.0):
+                d = dict(data)
+                d[name] = data[name].copy()
+                d[name][idx] += sign * a[idx]
+                xp, ok = reference_solve(d["P"], d["q"], d["G"], d["h"])
+                if ok:
+                    worst = max(worst, float(relative_error(xp, x)))
     return worst
 
 
