@@ -513,7 +513,7 @@ DONE, NEEDS_SAFEGUARD, NEEDS_QR = 0, 1, 2
 
 
 def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter, tol, eps,
-                            fallback, defer_qr=False):
+                            fallback, defer_qr=False, face_only=False):
     """Single-instance proximal dual active-set solve; arguments already validated.
 
     With ``fallback=False`` only the fast path (principal pivoting + tableau polish) runs;
@@ -523,7 +523,10 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
     ``defer_qr=True`` (float32 fast path only): an ill-conditioned face is not re-solved by
     QR here but returned as ``NEEDS_QR``, for the caller to solve again with
     ``defer_qr=False`` on those lanes only (about 13 % of the paper family: under ``vmap``
-    the QR would otherwise run for every lane of a chunk).
+    the QR would otherwise run for every lane of a chunk), or with ``face_only=True``:
+    then the warm start must be the fast path's own result, whose face is re-solved by QR
+    without pivoting again (``NEEDS_SAFEGUARD`` where the QR point misses ``5 tol``;
+    ``iterations`` is then 0, the caller keeps the fast path's count).
 
     Args:
         P: ``(n,)`` or ``(n, n)``.  q: ``(n,)``.  G: ``(m, n)``.  h: ``(m,)``.
@@ -575,37 +578,46 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
         w0 = jnp.where(is_eq, w0, jnp.maximum(w0, 0.0))
         w0 = jnp.where(warm & good, w0, 0.0)
         W0 = is_eq | (w0 > 0)
-        # Fast path: principal pivoting with rank-one tableau updates, then one refinement
-        # step with the tableau's face inverse. Problems it certifies (almost all) skip the
-        # safeguarded loop below; the others restart it from the pivoting result.
-        # (half of the iteration budget at most, so that the safeguarded path keeps the rest)
-        pr = _pivot.principal_pivoting(sq.H, sq.c, is_eq, W0, eps=eps, tol=tol,
-                                       max_pivots=max_iter // 2)
-        zt_f, w_f, err_f = _pivot.tableau_polish(sq.C, sq.qt, sq.c - sq.Cq, is_eq, pr)
-        w_f = jnp.where(jnp.isfinite(w_f), w_f, 0.0)
         needs_qr = jnp.zeros((), bool)
-        if _low_precision(dtype):
-            face = pr.basis[:, None] & pr.basis[None, :]
-            ill = jnp.max(jnp.where(face, jnp.abs(pr.T), 0.0)) > _ILL_CONDITIONED_FACE
-            if defer_qr:
-                needs_qr = ill
-            else:
-                zt_f, w_f, err_f = _prefer_qr(sq, w_f, tol, (zt_f, w_f, err_f), ill)
+        if face_only:
+            zt_f, w_f, err_f = face_solve(sq, w0, tol)
+            done_f, it_f = jnp.ones((), bool), jnp.zeros((), jnp.int32)
+        else:
+            # Fast path: principal pivoting with rank-one tableau updates, then one
+            # refinement step with the tableau's face inverse. Problems it certifies (almost
+            # all) skip the safeguarded loop below; the others restart it from the pivoting
+            # result. (Half of the iteration budget at most, so that the safeguarded path
+            # keeps the rest.)
+            pr = _pivot.principal_pivoting(sq.H, sq.c, is_eq, W0, eps=eps, tol=tol,
+                                           max_pivots=max_iter // 2)
+            zt_f, w_f, err_f = _pivot.tableau_polish(sq.C, sq.qt, sq.c - sq.Cq, is_eq, pr)
+            done_f, it_f = pr.done, pr.iterations
+            if _low_precision(dtype):
+                face = pr.basis[:, None] & pr.basis[None, :]
+                ill = jnp.max(jnp.where(face, jnp.abs(pr.T), 0.0)) > _ILL_CONDITIONED_FACE
+                if defer_qr:
+                    needs_qr = ill
+                else:
+                    zt_f, w_f, err_f = _prefer_qr(sq, w_f, tol, (zt_f, w_f, err_f), ill)
+        w_f = jnp.where(jnp.isfinite(w_f), w_f, 0.0)
         # Certified with a margin (the final status allows 50 tol): the tableau accumulates
         # rounding, so borderline points get the safeguarded refinement below.
-        fast = pr.done & (err_f <= 5 * tol) & jnp.all(jnp.isfinite(zt_f))
+        fast = done_f & (err_f <= 5 * tol) & jnp.all(jnp.isfinite(zt_f))
         if fallback:
             w, it, conv, infeas = dual_active_set(
                 sq.H, sq.c, sq.Cq, is_eq, w_f, is_eq | (w_f > 0), eps=eps, tol=tol,
-                max_iter=max_iter - pr.iterations, skip=fast)
+                max_iter=max_iter - it_f, skip=fast)
             zt, w, perr = _run_if(~fast, lambda: _refine_face(sq, w, eps, tol), (zt_f, w_f, err_f))
-            it = it + pr.iterations
+            it = it + it_f
             stage = jnp.asarray(DONE, jnp.int32)
         else:
-            zt, w, perr, it, conv = zt_f, w_f, err_f, pr.iterations, fast
+            zt, w, perr, it, conv = zt_f, w_f, err_f, it_f, fast
             infeas = jnp.zeros((), bool)
-            stage = jnp.where(good & ~fast, NEEDS_SAFEGUARD,
-                              jnp.where(good & needs_qr, NEEDS_QR, DONE)).astype(jnp.int32)
+            # (an ill-conditioned face goes to the QR first even when the Gram-based point
+            # missed the tolerance: the QR point usually passes, and the QR stage hands on
+            # to the safeguarded path what it cannot certify)
+            stage = jnp.where(good & needs_qr & done_f, NEEDS_QR,
+                              jnp.where(good & ~fast, NEEDS_SAFEGUARD, DONE)).astype(jnp.int32)
         zt = zt * sq.sigma
 
     if P.ndim == 1:

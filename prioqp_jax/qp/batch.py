@@ -69,13 +69,20 @@ def _batched_forward(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, e
     sol, stage = chunked(fast, args, chunk)
 
     # 2. float32: those faces re-solved with the QR, on the lanes that need it only, in
-    #    rounds of B/16 lanes (about 13 % of the paper family needs it; inline, every chunk
-    #    with one such lane paid for 32)
+    #    rounds of B/16 lanes (about 15 % of the paper family needs it; inline, every chunk
+    #    with one such lane paid for 32), starting from the fast path's own face (no second
+    #    pivoting) and keeping its pivot count
     if _as._low_precision(q.dtype):
         size = min(B, max(chunk, B // 16 // chunk * chunk))
-        qr = jax.vmap(partial(staged, fallback=False))
-        sol, stage = _in_rounds(lambda *a: chunked(qr, a, chunk), args, sol, stage,
-                                _as.NEEDS_QR, size)
+        qr = jax.vmap(partial(_as.solve_active_set_staged, warm=True, max_iter=max_iter,
+                              tol=tol, eps=eps, fallback=False, face_only=True))
+
+        def qr_round(P, q, G, h, A, b, y_ineq, y_eq, iterations):
+            sub, sub_stage = chunked(qr, (P, q, G, h, A, b, y_ineq, y_eq), chunk)
+            return sub._replace(iterations=iterations), sub_stage
+
+        sol, stage = _in_rounds(qr_round, args[:6] + (sol.y_ineq, sol.y_eq, sol.iterations),
+                                sol, stage, _as.NEEDS_QR, size)
 
     # 3. safeguarded path on the flagged lanes, a small buffer at a time
     full = jax.vmap(partial(staged, fallback=True))
