@@ -67,6 +67,28 @@ def timeit(fn, *args, reps=3, min_time=0.5):
     return first, best
 
 
+def timeit_interleaved(fns, *args, rounds=7, min_time=0.3):
+    """``{name: (first_call_s, best_per_call_s)}`` for functions of the same arguments, timed
+    in alternation (round by round), so that the machine's drifts hit all of them alike:
+    for ratios between them."""
+    out = {}
+    for name, fn in fns.items():
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        out[name] = [time.perf_counter() - t0, np.inf]
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            n, t0 = 0, time.perf_counter()
+            while True:
+                jax.block_until_ready(fn(*args))
+                n += 1
+                el = time.perf_counter() - t0
+                if el >= min_time or n >= 50:
+                    break
+            out[name][1] = min(out[name][1], el / n)
+    return {name: tuple(v) for name, v in out.items()}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="results/benchmarks/")
@@ -249,8 +271,8 @@ def main():
         return jnp.sum(jax.vmap(solve_qp)(P, q, G, h).z ** 2)
     g = jax.jit(jax.grad(loss, argnums=(1, 2, 3)))
     fwd = jax.jit(loss)
-    f1, pf = timeit(fwd, *sample(d64, Bv))
-    f2, pg = timeit(g, *sample(d64, Bv))
+    t = timeit_interleaved({"forward": fwd, "grad": g}, *sample(d64, Bv))
+    (f1, pf), (f2, pg) = t["forward"], t["grad"]
     record("ours_vmap_forward_f64", Bv, f1, pf)
     record("ours_vmap_value_and_grad_f64", Bv, f2, pg)
     res["gradient_cost_ratio"] = pg / pf
