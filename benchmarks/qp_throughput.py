@@ -49,44 +49,40 @@ def log(*a):
     print(*a, flush=True)
 
 
-def timeit(fn, *args, reps=3, min_time=0.5):
-    """(compile_or_first_call_s, best_per_call_s) with block_until_ready."""
+def _first_call(fn, *args):
+    """Seconds of the first call (compilation included)."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    best = np.inf
-    for _ in range(reps):
-        n, t0 = 0, time.perf_counter()
-        while True:
-            jax.block_until_ready(fn(*args))
-            n += 1
-            el = time.perf_counter() - t0
-            if el >= min_time or n >= 50:
-                break
-        best = min(best, el / n)
-    return first, best
+    return time.perf_counter() - t0
+
+
+def _per_call(fn, *args, min_time):
+    """Mean seconds per call over calls repeated for ``min_time`` (at most 50)."""
+    n, t0 = 0, time.perf_counter()
+    while True:
+        jax.block_until_ready(fn(*args))
+        n += 1
+        el = time.perf_counter() - t0
+        if el >= min_time or n >= 50:
+            return el / n
+
+
+def timeit(fn, *args, reps=3, min_time=0.5):
+    """(compile_or_first_call_s, best_per_call_s) with block_until_ready."""
+    first = _first_call(fn, *args)
+    return first, min(_per_call(fn, *args, min_time=min_time) for _ in range(reps))
 
 
 def timeit_interleaved(fns, *args, rounds=7, min_time=0.3):
     """``{name: (first_call_s, best_per_call_s)}`` for functions of the same arguments, timed
     in alternation (round by round), so that the machine's drifts hit all of them alike:
     for ratios between them."""
-    out = {}
-    for name, fn in fns.items():
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        out[name] = [time.perf_counter() - t0, np.inf]
+    first = {name: _first_call(fn, *args) for name, fn in fns.items()}
+    best = dict.fromkeys(fns, np.inf)
     for _ in range(rounds):
         for name, fn in fns.items():
-            n, t0 = 0, time.perf_counter()
-            while True:
-                jax.block_until_ready(fn(*args))
-                n += 1
-                el = time.perf_counter() - t0
-                if el >= min_time or n >= 50:
-                    break
-            out[name][1] = min(out[name][1], el / n)
-    return {name: tuple(v) for name, v in out.items()}
+            best[name] = min(best[name], _per_call(fn, *args, min_time=min_time))
+    return {name: (first[name], best[name]) for name in fns}
 
 
 def main():

@@ -179,9 +179,9 @@ def test_float32_misses_are_within_the_problems_float32_sensitivity():
     # The few float32 errors above 1e-4 must be no larger than what float32 itself allows:
     # the exact solution's change under data perturbations at float32's unit roundoff
     # (float32_sensitivity: rows ~ l apart with slacks ~ l |delta| move by ~u/l). The
-    # benchmark's 1,000-problem sample (3 such misses, err/sensitivity 0.44-0.98) and
+    # benchmark's 1,000-problem sample (3 such misses, err/sensitivity 0.45-1.00) and
     # problems 4,000-4,999 of seed 1, where two points violated rows with coefficients ~l by
-    # ~1e-5 (err/sensitivity 70 and 223) under the former float32 tolerance 2e-6.
+    # ~1e-5 (err/sensitivity 145 and 836) under the former float32 tolerance 2e-6.
     a = controller_family(np.random.default_rng(0), 1000, 6, 4, repeat=0)
     b = controller_family(np.random.default_rng(1), 5000, 6, 4, repeat=0)
     batch = QPBatch(*[np.concatenate([x, y[4000:]]) for x, y in zip(a, b, strict=True)])

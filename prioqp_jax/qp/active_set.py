@@ -61,7 +61,7 @@ from prioqp_jax.qp.solution import QPSolution, QPStatus
 # Proximal regularization (relative to the unit-diagonal dual Hessian) and refinement steps.
 # The float32 tolerance is ~17 unit roundoffs: a scaled violation of tol on a row whose other
 # coefficients are ~l (priority rows) moves z by ~tol / l, and with 2e-6 that was up to
-# 5.6e-4 on problems whose float32 sensitivity is ~1e-5 (tests/test_qp_family.py,
+# 5.6e-4 on problems whose float32 sensitivity is below 4e-6 (tests/test_qp_family.py;
 # 1e-6 costs ~6 % float32 throughput).
 _EPS = {jnp.dtype("float64"): 1e-12, jnp.dtype("float32"): 1e-5}
 _TOL = {jnp.dtype("float64"): 1e-13, jnp.dtype("float32"): 1e-6}
