@@ -303,6 +303,25 @@ def main():
     R["osqp_loop"] = [dict(batch=n_loop // 3, per_call_s=wall, qp_per_s=(n_loop // 3) / wall)]
     log(f"  osqp loop: {(n_loop // 3) / wall:,.0f} QP/s")
 
+    # ---------- head to head: ours on all cores, DAQP's C and qpax in alternating rounds ----
+    # (the machine drifts by up to 1.75x between runs: per-round ratios are the robust ones)
+    Bh = min(args.target_batch, Bmax)
+    ours_args, qpax_args = presharded(d64, Bh), sample(d64, Bq)
+    _first_call(_sharded, *ours_args)
+    rounds = []
+    for _ in range(2 if quick else 5):
+        rounds.append(dict(
+            ours_f64_qp_per_s=Bh / _per_call(_sharded, *ours_args, min_time=0.3),
+            daqp_internal_spread_over_cores=_NCORES * n_loop / daqp_loop(0, n_loop),
+            qpax_vmap_f64=Bq / _per_call(qpax_b, *qpax_args, min_time=0.3)))
+    h2h = dict(batch=Bh, rounds=rounds)
+    for peer in ("daqp_internal_spread_over_cores", "qpax_vmap_f64"):
+        r = [x["ours_f64_qp_per_s"] / x[peer] for x in rounds]
+        h2h[f"ratio_to_{peer}"] = dict(median=float(np.median(r)), min=min(r), max=max(r))
+        log(f"  head to head, batch {Bh}, {len(r)} alternating rounds: ours f64 / {peer} "
+            f"median {np.median(r):.2f} (range {min(r):.2f}-{max(r):.2f})")
+    res["head_to_head"] = h2h
+
     # ---------------- ratios at the target batch -----------------
     def best(name, B=None):
         rows = R.get(name, [])
