@@ -220,8 +220,7 @@ def main():
             for j, ej in zip(idx[e > 1e-4], e[e > 1e-4], strict=True):
                 s = float32_sensitivity(fam.P[j], fam.q[j], fam.G[j], fam.h[j], x=X[j])
                 misses.append(dict(problem=int(j), rel_err=float(ej), float32_sensitivity=s))
-                log(f"    problem {j}: error {misses[-1]['rel_err']:.2e}, "
-                    f"float32 sensitivity {s:.2e}")
+                log(f"    problem {j}: error {ej:.2e}, float32 sensitivity {s:.2e}")
             res["agreement"][name]["misses_1e-4"] = misses
             res["agreement"][name]["within_1e-4_or_2x_sensitivity"] = int(
                 np.sum(e <= 1e-4) + sum(m["rel_err"] <= 2 * m["float32_sensitivity"]

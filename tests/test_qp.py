@@ -22,10 +22,6 @@ def _batched(fn=solve_qp, **kw):
     return jax.jit(jax.vmap(lambda P, q, G, h, A, b: fn(P, q, G, h, A, b, **kw)))
 
 
-def _rel_err(z, x):
-    return np.abs(z - x).max() / max(1.0, np.abs(x).max())
-
-
 def _check_against_reference(batch, sol, solver="daqp", tol=1e-8, max_cert=0.015,
                              max_flagged=0.0, max_ref_failed=0.0):
     st = np.asarray(sol.status)

@@ -74,8 +74,7 @@ def _batched_forward(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, e
     #    pivoting) and keeping its pivot count
     if _as._low_precision(q.dtype):
         size = min(B, max(chunk, B // 16 // chunk * chunk))
-        qr = jax.vmap(partial(_as.solve_active_set_staged, warm=True, max_iter=max_iter,
-                              tol=tol, eps=eps, fallback=False, face_only=True))
+        qr = jax.vmap(partial(staged, warm=True, fallback=False, face_only=True))
 
         def qr_round(P, q, G, h, A, b, y_ineq, y_eq, iterations):
             sub, sub_stage = chunked(qr, (P, q, G, h, A, b, y_ineq, y_eq), chunk)

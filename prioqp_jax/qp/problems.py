@@ -270,8 +270,7 @@ def compare_to_reference(batch: QPBatch, z, status=None, *, tol=1e-8, solver="da
         if status is not None and int(status[k]) != 0:
             flagged += 1  # we did not claim SOLVED (e.g. INACCURATE): reported, not compared
             continue
-        scale = max(1.0, np.abs(x).max())
-        e = np.abs(z[k] - x).max() / scale
+        e = float(relative_error(z[k], x))
         errs[k] = e
         if e <= tol:
             agree += 1
