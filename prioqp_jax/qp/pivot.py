@@ -105,16 +105,23 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
 
     def select(v, basis, tried, it):
         """``(kk, act, by_force)`` of the next pivot."""
-        rem = forced & ~tried
-        any_rem = jnp.any(rem)
+        # Every choice is a least index found by plain min reductions: XLA's argmin/argmax
+        # (variadic value-index reductions) cost several times as much under vmap.
+        def first(mask):  # least index where mask holds, k if none
+            return jnp.min(jnp.where(mask, iota, k))
+
+        i_rem = first(forced & ~tried)
+        any_rem = i_rem < k
         # A basic free multiplier never leaves the basis; its value has no sign constraint.
         cand = jnp.where(is_eq & basis, jnp.inf, v)
-        infeasible = cand < -tol
+        i_inf = first(cand < -tol)
         # Most negative first (few pivots); after k rule pivots, Murty's least-index rule,
-        # which cannot cycle on a P-matrix (rounding can make the first rule cycle).
-        kn = jnp.where(it < k, jnp.argmin(cand), jnp.argmax(infeasible))
-        kk = jnp.where(any_rem, jnp.argmax(rem), kn)
-        return kk, any_rem | jnp.any(infeasible), any_rem
+        # which cannot cycle on a P-matrix (rounding can make the first rule cycle). (The
+        # clamp keeps the index in range when v holds a NaN; such a lane ends not done.)
+        i_min = jnp.minimum(first(cand == jnp.min(cand)), k - 1)
+        kn = jnp.where(it < k, i_min, i_inf)
+        kk = jnp.where(any_rem, i_rem, kn)
+        return kk, any_rem | (i_inf < k), any_rem
 
     def cond(st: _State):
         return (st.act & ~st.broken & (st.by_force | (st.it < max_pivots))
@@ -123,11 +130,12 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
     def body(st: _State) -> _State:
         eb = iota == st.kk
         e = eb.astype(dtype)
-        # one-hot contractions instead of dynamic indexing: elementwise under vmap
-        col = jnp.sum(st.T * e[None, :], axis=1)
-        piv = jnp.sum(col * e)
-        vk = jnp.sum(st.v * e)
-        in_k = jnp.any(st.basis & eb)
+        # dynamic indexing (a gather under vmap) rather than one-hot contractions: XLA
+        # gathers one column in a fraction of the time it takes to reduce the whole tableau
+        col = st.T[:, st.kk]
+        piv = col[st.kk]
+        vk = st.v[st.kk]
+        in_k = st.basis[st.kk]
         sgn = jnp.where(st.basis == in_k, 1.0, -1.0).astype(dtype)
         ok = jnp.isfinite(piv) & (piv > tiny)
         ip = 1.0 / jnp.where(ok, piv, 1.0)
