@@ -1,8 +1,13 @@
-"""Pivot-kernel variants: four rewrites of the principal-pivoting loop, side by side.
+"""Pivot-kernel variants: five versions of the principal-pivoting loop, side by side.
 
-A record of what did *not* pay off (benchmarks/README_qp.md, "What did not pay off"): each
-variant makes exactly the same pivots as :func:`prioqp_jax.qp.pivot.principal_pivoting`
+Each variant makes exactly the same pivots as :func:`prioqp_jax.qp.pivot.principal_pivoting`
 (checked bit for bit before timing), organized differently for XLA's CPU backend:
+
+* ``one_hot``: the library kernel up to the sixth session: the pivot's column, value,
+  ``v_kk`` and side by one-hot contractions, the choice by ``argmin``/``argmax`` (the
+  library now gathers them by dynamic indexing and chooses by plain min reductions);
+
+The other four are a record of what did *not* pay off (benchmarks/README_qp.md):
 
 * ``carried``: the pivot selection as one variadic reduction that also returns the pivot's
   value, diagonal entry and side, carried in the loop state (fewer reductions per pivot);
@@ -15,7 +20,7 @@ variant makes exactly the same pivots as :func:`prioqp_jax.qp.pivot.principal_pi
   plain reductions (about 7 kernels per pivot).
 
 Run: ``python benchmarks/pivot_kernels.py --out results/benchmarks`` (one process, float64,
-the paper family's scaled dual Hessians, B = 32,768, chunks of 32 and 128); writes
+the paper family's scaled dual Hessians, B = 32,768, chunks of 32, 64 and 128); writes
 ``pivot_kernels.json`` with microseconds per QP and the ratio to the library kernel.
 """
 
@@ -130,6 +135,58 @@ def principal_pivoting2(H, c, is_eq, W0, *, eps, tol, max_pivots):
     w = jnp.where(st.basis, st.v, 0.0)
     w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
     return PivotResult(w=w, basis=st.basis, T=st.T, iterations=st.it, done=done)
+
+
+def principal_pivoting_onehot(H, c, is_eq, W0, *, eps, tol, max_pivots):
+    """Variant ``one_hot``: the library kernel before the sixth session."""
+    k = H.shape[0]
+    dtype = c.dtype
+    iota = jnp.arange(k)
+    T0 = H + eps * jnp.eye(k, dtype=dtype)
+    forced = is_eq | W0
+    tiny = 0.1 * eps
+
+    def select(v, basis, tried, it):
+        rem = forced & ~tried
+        any_rem = jnp.any(rem)
+        cand = jnp.where(is_eq & basis, jnp.inf, v)
+        infeasible = cand < -tol
+        kn = jnp.where(it < k, jnp.argmin(cand), jnp.argmax(infeasible))
+        kk = jnp.where(any_rem, jnp.argmax(rem), kn)
+        return kk, any_rem | jnp.any(infeasible), any_rem
+
+    def cond(st):
+        return (st[8] & ~st[6] & (st[9] | (st[4] < max_pivots)) & (st[5] < max_pivots + k))
+
+    def body(st):
+        T, v, basis, tried, it, total, _, kk, _, by_force = st
+        eb = iota == kk
+        e = eb.astype(dtype)
+        col = jnp.sum(T * e[None, :], axis=1)
+        piv = jnp.sum(col * e)
+        vk = jnp.sum(v * e)
+        in_k = jnp.any(basis & eb)
+        sgn = jnp.where(basis == in_k, 1.0, -1.0).astype(dtype)
+        ok = jnp.isfinite(piv) & (piv > tiny)
+        ip = 1.0 / jnp.where(ok, piv, 1.0)
+        u = col + e
+        rho = jnp.where(eb, -ip, sgn * col * ip)
+        T = jnp.where(eb[None, :], -e[:, None], T) - u[:, None] * rho[None, :]
+        v = jnp.where(eb, -vk * ip, v - col * (vk * ip))
+        basis = basis ^ eb
+        tried = tried | (eb & forced)
+        it = it + (~by_force).astype(jnp.int32)
+        return (T, v, basis, tried, it, total + 1, ~ok) + select(v, basis, tried, it)
+
+    b0 = jnp.zeros((k,), bool)
+    z0 = jnp.zeros((), jnp.int32)
+    st = lax.while_loop(cond, body, (T0, c, b0, b0, z0, z0, jnp.zeros((), bool))
+                        + select(c, b0, b0, z0))
+    T, v, basis, _, it, _, broken, _, act, _ = st
+    w = jnp.where(basis, v, 0.0)
+    w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
+    return PivotResult(w=w, basis=basis, T=T, iterations=it,
+                       done=~act & ~broken & jnp.all(jnp.isfinite(v)))
 
 
 class _S3(NamedTuple):
@@ -405,6 +462,7 @@ def main():
         return principal_pivoting_aug(H, c, is_eq, jnp.zeros(c.shape, bool), **kw)
 
     variants = {"library": per_lane(_pivot.principal_pivoting),
+                "one_hot": per_lane(principal_pivoting_onehot),
                 "carried": per_lane(principal_pivoting2),
                 "batch_explicit": explicit, "batch_last": batch_last, "augmented": augmented}
 
@@ -418,7 +476,7 @@ def main():
 
     res = dict(batch=B, n=int(q.shape[1]), m=int(m), devices=[str(d) for d in jax.devices()],
                load_avg=os.getloadavg(), results={})
-    for chunk in (32, 128):
+    for chunk in (32, 64, 128):
         fns = {k: chunked(v, chunk) for k, v in variants.items()}
         ref = fns["library"](sq.H, sq.c)
         for name, f in fns.items():  # answers first: the same pivots, bit for bit

@@ -37,6 +37,7 @@ import numpy as np  # noqa: E402
 jax.config.update("jax_enable_x64", True)  # the benchmark is a script, not library code
 
 from prioqp_jax.qp import solve_qp, solve_qp_batch  # noqa: E402
+from prioqp_jax.qp.chunks import DEFAULT_CHUNK  # noqa: E402
 from prioqp_jax.qp.problems import (  # noqa: E402
     controller_family,
     float32_sensitivity,
@@ -91,7 +92,7 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--N", type=int, default=6)
     ap.add_argument("--M", type=int, default=4)
-    ap.add_argument("--chunk", type=int, default=32)
+    ap.add_argument("--chunk", type=int, default=DEFAULT_CHUNK)
     ap.add_argument("--target-batch", type=int, default=32768)
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)

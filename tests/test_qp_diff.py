@@ -110,15 +110,20 @@ def test_warm_start_gets_no_gradient_and_same_value():
 
 
 def test_vmapped_gradient_in_chunks_does_not_depend_on_the_chunking():
-    # 45 problems: the backward under vmap runs in chunks of 32 (the second one padded by
-    # repeating the last problem). Each lane's gradient must not depend on its chunk-mates or
-    # the padding: equal to the gradients of the 32- and 13-problem batches (one chunk each,
-    # no padding). (Single-problem gradients are not a valid oracle here: with dependent
-    # active rows the multipliers, and so dG, are not unique.)
+    # DEFAULT_CHUNK + 13 problems: the backward under vmap runs in chunks of DEFAULT_CHUNK
+    # (the second one padded by repeating the last problem). Each lane's gradient must not
+    # depend on its chunk-mates or the padding: equal to the gradients of the two batches of
+    # one chunk each (no padding). Chain stacks without repeated pairs: with dependent
+    # active rows the multipliers (and so dG) are not unique, and a chunk of 13 lanes is
+    # compiled differently from a padded one of 64: ulp-level differences in z then moved
+    # y by 1.5e-5 on one all-pairs problem, which is no leak.
+    from prioqp_jax.qp.chunks import DEFAULT_CHUNK
     from prioqp_jax.qp.problems import controller_family
 
+    n = DEFAULT_CHUNK + 13
     rng = np.random.default_rng(7)
-    batch = controller_family(rng, 45, 3, 3, l_range=(0.05, 0.5), kappa_range=(1.0, 100.0))
+    batch = controller_family(rng, n, 3, 3, l_range=(0.05, 0.5), kappa_range=(1.0, 100.0),
+                              repeat=0, form="chain")
     P, q, G, h, A, b = map(jnp.asarray, batch)
 
     def loss(q, G, h, P, A, b):
@@ -127,9 +132,10 @@ def test_vmapped_gradient_in_chunks_does_not_depend_on_the_chunking():
 
     grad = jax.grad(loss, argnums=(0, 1, 2))
     full = grad(q, G, h, P, A, b)
-    parts = [grad(*(x[sl] for x in (q, G, h, P, A, b))) for sl in (slice(0, 32), slice(32, 45))]
+    parts = [grad(*(x[sl] for x in (q, G, h, P, A, b)))
+             for sl in (slice(0, DEFAULT_CHUNK), slice(DEFAULT_CHUNK, n))]
     for k, gf in enumerate(full):
-        assert gf.shape[0] == 45 and np.all(np.isfinite(np.asarray(gf)))
+        assert gf.shape[0] == n and np.all(np.isfinite(np.asarray(gf)))
         expect = np.concatenate([np.asarray(part[k]) for part in parts])
         np.testing.assert_allclose(np.asarray(gf), expect, rtol=1e-12, atol=1e-14)
     assert float(jnp.max(jnp.abs(full[2]))) > 0  # some constraint is active: h matters

@@ -2,8 +2,9 @@
 
 On a CPU a vmapped ``while_loop`` runs every lane as long as the slowest one, and a big
 batch's loop state falls out of cache; chunks of ``DEFAULT_CHUNK`` problems keep a rare long
-pivot sequence from holding up more than its own chunk and stay in cache (chunks of 128 or
-512 were slower on the paper family, see benchmarks/README_qp.md). Used by the forward
+pivot sequence from holding up more than its own chunk and stay in cache (on the paper
+family 64 beat 32 by 5-18 % once a pivot step cost fewer kernels; 48, 96 and 128 or more
+were slower, see benchmarks/README_qp.md). Used by the forward
 (``solve_qp_batch`` and the ``vmap`` rule of ``solve_qp``) and by the backward pass.
 """
 
@@ -15,7 +16,7 @@ from jax import lax
 
 __all__ = ["DEFAULT_CHUNK", "chunked", "chunked_vmap", "with_batch_rule"]
 
-DEFAULT_CHUNK = 32
+DEFAULT_CHUNK = 64
 
 
 def chunked(batched_fn, args, chunk):

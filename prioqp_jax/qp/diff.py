@@ -24,8 +24,6 @@ active-set change (weakly active constraints) they are one of the one-sided deri
 
 from __future__ import annotations
 
-from functools import partial
-
 import jax
 import jax.numpy as jnp
 
@@ -102,7 +100,12 @@ def differentiable(forward, *, eps, act_tol=0.0, batched=False):
     backward pass is then the single-problem VJP, vmapped in chunks); otherwise the VJP's
     own ``vmap`` (``vmap(solve_qp)``) runs in chunks.
     """
-    vjp = partial(kkt_vjp, eps=eps, act_tol=act_tol)
+    def vjp(P, q, G, h, A, b, sol, gz, gy_ineq, gy_eq):
+        grads = kkt_vjp(P, q, G, h, A, b, sol, gz, gy_ineq, gy_eq, eps=eps, act_tol=act_tol)
+        # A failed solve has no meaningful derivative: zeros rather than garbage. (Per
+        # problem, inside the chunks: a separate pass over the batch's G_bar costs more.)
+        return tuple(jnp.where(sol.status == 0, g, 0.0) for g in grads)
+
     # Batched, the backward runs in chunks like the forward (its forced pivots are a
     # while loop too): measured 1.3x faster than one vmap over 4,096 lanes.
     if batched:
@@ -124,10 +127,6 @@ def differentiable(forward, *, eps, act_tol=0.0, batched=False):
     def bwd(res, ct):
         P, q, G, h, A, b, sol, y0_ineq, y0_eq = res
         grads = vjp(P, q, G, h, A, b, sol, ct.z, ct.y_ineq, ct.y_eq)
-        # A failed solve has no meaningful derivative: return zeros rather than garbage.
-        ok = sol.status == 0
-        grads = tuple(jnp.where(ok.reshape(ok.shape + (1,) * (g.ndim - ok.ndim)), g, 0.0)
-                      for g in grads)
         return grads + (jnp.zeros_like(y0_ineq), jnp.zeros_like(y0_eq))
 
     solve.defvjp(fwd, bwd)
