@@ -314,11 +314,13 @@ def main():
             ours_f64_qp_per_s=Bh / _per_call(_sharded, *ours_args, min_time=0.3),
             daqp_internal_spread_over_cores=_NCORES * n_loop / daqp_loop(0, n_loop),
             qpax_vmap_f64=Bq / _per_call(qpax_b, *qpax_args, min_time=0.3)))
-    # DAQP's loop runs faster once warm (its first, cold loop above: ~0.65x): the peers'
-    # best-of rows below include these rounds
+    # DAQP's loop runs faster once warm (its first, cold loop above: ~0.65x): the best-of
+    # rows below include these rounds, for the peers and for ours alike
     for x in rounds:
         spread = x["daqp_internal_spread_over_cores"]
-        for name, B, qps in (("daqp_internal_spread_over_cores", n_loop, spread),
+        for name, B, qps in ((f"ours_batch_f64_{len(jax.devices())}cores", Bh,
+                              x["ours_f64_qp_per_s"]),
+                             ("daqp_internal_spread_over_cores", n_loop, spread),
                              ("daqp_internal_1core", n_loop, spread / _NCORES),
                              ("qpax_vmap_f64", Bq, x["qpax_vmap_f64"])):
             R[name].append(dict(batch=B, per_call_s=B / qps, qp_per_s=qps, round=True))
@@ -373,12 +375,12 @@ def plot(res: dict, path: str) -> None:
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for k, (name, rows) in enumerate(res["results"].items()):
         c = colors[k % len(colors)]
-        bs = [r["batch"] for r in rows]
-        qs = [r["qp_per_s"] for r in rows]
-        if len(set(bs)) > 1:
+        bs = sorted({r["batch"] for r in rows})  # best rate per batch size
+        qs = [max(r["qp_per_s"] for r in rows if r["batch"] == b) for b in bs]
+        if len(bs) > 1:
             ax.loglog(bs, qs, "o-", color=c, label=name)
         else:  # one batch size (a peer, or one of ours): its best rate
-            ax.axhline(max(qs), ls=(0, (4, 2)) if k % 2 else ":", lw=1.2, color=c,
+            ax.axhline(qs[0], ls=(0, (4, 2)) if k % 2 else ":", lw=1.2, color=c,
                        label=f"{name} (B = {bs[0]})")
     ax.axhline(1e6, color="k", lw=2, alpha=0.4, label="target 1,000,000 QP/s (float64)")
     ax.set_xscale("log")
