@@ -85,14 +85,17 @@ def _pick2(key, *vals):
         jnp.zeros((), x.dtype) for x in vals)
     return lax.reduce((key, iota) + vals, init, comb, (0,))
 
+def _prologue(H, c, is_eq, W0, eps):
+    """What the single-lane variants share: ``k``, dtype, index vector, regularized
+    tableau, forced indices, the healthy-pivot floor."""
+    k = H.shape[0]
+    return (k, c.dtype, jnp.arange(k), H + eps * jnp.eye(k, dtype=c.dtype), is_eq | W0,
+            0.1 * eps)
+
+
 def principal_pivoting2(H, c, is_eq, W0, *, eps, tol, max_pivots):
     """Variant ``carried``: one variadic selection reduction, pivot data in the state."""
-    k = H.shape[0]
-    dtype = c.dtype
-    iota = jnp.arange(k)
-    T0 = H + eps * jnp.eye(k, dtype=dtype)
-    forced = is_eq | W0
-    tiny = 0.1 * eps
+    k, dtype, iota, T0, forced, tiny = _prologue(H, c, is_eq, W0, eps)
     big = jnp.finfo(dtype).max
 
     def select(v, diag, basis, tried, it):
@@ -139,12 +142,7 @@ def principal_pivoting2(H, c, is_eq, W0, *, eps, tol, max_pivots):
 
 def principal_pivoting_onehot(H, c, is_eq, W0, *, eps, tol, max_pivots):
     """Variant ``one_hot``: the library kernel before the sixth session."""
-    k = H.shape[0]
-    dtype = c.dtype
-    iota = jnp.arange(k)
-    T0 = H + eps * jnp.eye(k, dtype=dtype)
-    forced = is_eq | W0
-    tiny = 0.1 * eps
+    k, dtype, iota, T0, forced, tiny = _prologue(H, c, is_eq, W0, eps)
 
     def select(v, basis, tried, it):
         rem = forced & ~tried
