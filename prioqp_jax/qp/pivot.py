@@ -76,7 +76,6 @@ class _State(NamedTuple):
     basis: jax.Array
     tried: jax.Array  # forced (warm-start / equality) pivots already made
     it: jax.Array  # pivots chosen by the rule (active-set changes)
-    total: jax.Array  # all pivots, forced ones included
     broken: jax.Array
     # the next pivot, chosen once per step (the loop condition and the body both need it)
     kk: jax.Array  # its index
@@ -124,8 +123,8 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
         return kk, any_rem | (i_inf < k), any_rem
 
     def cond(st: _State):
-        return (st.act & ~st.broken & (st.by_force | (st.it < max_pivots))
-                & (st.total < max_pivots + k))
+        # At most max_pivots rule pivots and k forced ones (each index once: ``tried``).
+        return st.act & ~st.broken & (st.by_force | (st.it < max_pivots))
 
     def body(st: _State) -> _State:
         eb = iota == st.kk
@@ -146,11 +145,11 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
         basis = st.basis ^ eb
         tried = st.tried | (eb & forced)
         it = st.it + (~st.by_force).astype(jnp.int32)
-        return _State(T, v, basis, tried, it, st.total + 1, ~ok, *select(v, basis, tried, it))
+        return _State(T, v, basis, tried, it, ~ok, *select(v, basis, tried, it))
 
     basis0 = jnp.zeros((k,), bool)
     it0 = jnp.zeros((), jnp.int32)
-    st0 = _State(T0, c, basis0, basis0, it0, it0, jnp.zeros((), bool),
+    st0 = _State(T0, c, basis0, basis0, it0, jnp.zeros((), bool),
                  *select(c, basis0, basis0, it0))
     st = lax.while_loop(cond, body, st0)
     done = ~st.act & ~st.broken & jnp.all(jnp.isfinite(st.v))
