@@ -141,8 +141,10 @@ def principal_pivoting2(H, c, is_eq, W0, *, eps, tol, max_pivots):
 
 
 def principal_pivoting_onehot(H, c, is_eq, W0, *, eps, tol, max_pivots):
-    """Variant ``one_hot``: the library kernel before the sixth session."""
+    """Variant ``one_hot``: the library kernel before the sixth session (on the library's
+    loop state; its former total-pivot counter changed no pivot)."""
     k, dtype, iota, T0, forced, tiny = _prologue(H, c, is_eq, W0, eps)
+    State = _pivot._State
 
     def select(v, basis, tried, it):
         rem = forced & ~tried
@@ -154,37 +156,35 @@ def principal_pivoting_onehot(H, c, is_eq, W0, *, eps, tol, max_pivots):
         return kk, any_rem | jnp.any(infeasible), any_rem
 
     def cond(st):
-        return (st[8] & ~st[6] & (st[9] | (st[4] < max_pivots)) & (st[5] < max_pivots + k))
+        return st.act & ~st.broken & (st.by_force | (st.it < max_pivots))
 
     def body(st):
-        T, v, basis, tried, it, total, _, kk, _, by_force = st
-        eb = iota == kk
+        eb = iota == st.kk
         e = eb.astype(dtype)
-        col = jnp.sum(T * e[None, :], axis=1)
+        col = jnp.sum(st.T * e[None, :], axis=1)
         piv = jnp.sum(col * e)
-        vk = jnp.sum(v * e)
-        in_k = jnp.any(basis & eb)
-        sgn = jnp.where(basis == in_k, 1.0, -1.0).astype(dtype)
+        vk = jnp.sum(st.v * e)
+        in_k = jnp.any(st.basis & eb)
+        sgn = jnp.where(st.basis == in_k, 1.0, -1.0).astype(dtype)
         ok = jnp.isfinite(piv) & (piv > tiny)
         ip = 1.0 / jnp.where(ok, piv, 1.0)
         u = col + e
         rho = jnp.where(eb, -ip, sgn * col * ip)
-        T = jnp.where(eb[None, :], -e[:, None], T) - u[:, None] * rho[None, :]
-        v = jnp.where(eb, -vk * ip, v - col * (vk * ip))
-        basis = basis ^ eb
-        tried = tried | (eb & forced)
-        it = it + (~by_force).astype(jnp.int32)
-        return (T, v, basis, tried, it, total + 1, ~ok) + select(v, basis, tried, it)
+        T = jnp.where(eb[None, :], -e[:, None], st.T) - u[:, None] * rho[None, :]
+        v = jnp.where(eb, -vk * ip, st.v - col * (vk * ip))
+        basis = st.basis ^ eb
+        tried = st.tried | (eb & forced)
+        it = st.it + (~st.by_force).astype(jnp.int32)
+        return State(T, v, basis, tried, it, ~ok, *select(v, basis, tried, it))
 
     b0 = jnp.zeros((k,), bool)
     z0 = jnp.zeros((), jnp.int32)
-    st = lax.while_loop(cond, body, (T0, c, b0, b0, z0, z0, jnp.zeros((), bool))
-                        + select(c, b0, b0, z0))
-    T, v, basis, _, it, _, broken, _, act, _ = st
-    w = jnp.where(basis, v, 0.0)
+    st = lax.while_loop(cond, body, State(T0, c, b0, b0, z0, jnp.zeros((), bool),
+                                          *select(c, b0, b0, z0)))
+    w = jnp.where(st.basis, st.v, 0.0)
     w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
-    return PivotResult(w=w, basis=basis, T=T, iterations=it,
-                       done=~act & ~broken & jnp.all(jnp.isfinite(v)))
+    return PivotResult(w=w, basis=st.basis, T=st.T, iterations=st.it,
+                       done=~st.act & ~st.broken & jnp.all(jnp.isfinite(st.v)))
 
 
 class _S3(NamedTuple):

@@ -151,7 +151,8 @@ def main():
         return solve_qp_batch(P, q, G, h, chunk=args.chunk)
     ours_vmap = jax.jit(jax.vmap(solve_qp))
 
-    mesh = jax.make_mesh((len(jax.devices()),), ("x",))
+    ndev = len(jax.devices())  # the sharded entries are named after it
+    mesh = jax.make_mesh((ndev,), ("x",))
     spec = jax.sharding.PartitionSpec("x")
     _sharded = jax.jit(jax.shard_map(
         lambda P, q, G, h: solve_qp_batch(P, q, G, h, chunk=args.chunk),
@@ -254,7 +255,6 @@ def main():
         for B in batches:
             first, per = timeit(ours_batch, *sample(d, B))
             record(f"ours_batch_{dname}", B, first, per)
-        ndev = len(jax.devices())
         for B in [b for b in batches if b >= args.target_batch // 8 and b % ndev == 0][:2]:
             first, per = timeit(_sharded, *presharded(d, B))
             record(f"ours_batch_{dname}_{ndev}cores", B, first, per)
@@ -318,7 +318,7 @@ def main():
     # rows below include these rounds, for the peers and for ours alike
     for x in rounds:
         spread = x["daqp_internal_spread_over_cores"]
-        for name, B, qps in ((f"ours_batch_f64_{len(jax.devices())}cores", Bh,
+        for name, B, qps in ((f"ours_batch_f64_{ndev}cores", Bh,
                               x["ours_f64_qp_per_s"]),
                              ("daqp_internal_spread_over_cores", n_loop, spread),
                              ("daqp_internal_1core", n_loop, spread / _NCORES),
@@ -340,7 +340,6 @@ def main():
         return max(r["qp_per_s"] for r in rows) if rows else float("nan")
 
     Bt = args.target_batch
-    ndev = len(jax.devices())
     ours64 = max(best("ours_batch_f64", Bt), best(f"ours_batch_f64_{ndev}cores", Bt))
     ours32 = max(best("ours_batch_f32", Bt), best(f"ours_batch_f32_{ndev}cores", Bt))
     peers = {k: best(k) for k in ("daqp_internal_spread_over_cores", "daqp_internal_1core",
