@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from prioqp_jax.qp import active_set as _as
-from prioqp_jax.qp.batch import _batched_forward, solve_qp_batch
+from prioqp_jax.qp.batch import _batched_forward, as_dtype, common_float_dtype, solve_qp_batch
 from prioqp_jax.qp.chunks import DEFAULT_CHUNK, with_batch_rule
 from prioqp_jax.qp.diff import differentiable as _differentiable
 from prioqp_jax.qp.solution import QPSolution, QPStatus, cold_start
@@ -35,39 +35,35 @@ def validate_qp(P, q, G, h, A=None, b=None):
     Returns the arrays converted to one floating dtype, ``A``/``b`` replaced by empty arrays
     when absent. Raises ``ValueError`` naming the offending argument.
     """
-    arrs = [P, q, G, h, A, b]
-    dts = [jnp.asarray(x).dtype for x in arrs if x is not None]
-    dtype = jnp.result_type(*dts)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = jnp.result_type(dtype, jnp.float32)
-    q = jnp.asarray(q, dtype)
+    dtype = common_float_dtype(P, q, G, h, A, b)
+    q = as_dtype(q, dtype)
     if q.ndim != 1:
         raise ValueError(f"q must be a vector (n,), got shape {q.shape}")
     n = q.shape[0]
-    P = jnp.asarray(P, dtype)
+    P = as_dtype(P, dtype)
     if P.shape not in ((n,), (n, n)):
         raise ValueError(f"P must have shape ({n},) (diagonal) or ({n}, {n}), got {P.shape}")
-    if G is None:
-        G = jnp.zeros((0, n), dtype)
-        h = jnp.zeros((0,), dtype) if h is None else h
-    G = jnp.asarray(G, dtype)
+    if G is None:  # empty NumPy arrays: no device dispatch
+        G = np.zeros((0, n), dtype)
+        h = np.zeros((0,), dtype) if h is None else h
+    G = as_dtype(G, dtype)
     if G.ndim != 2 or G.shape[1] != n:
         raise ValueError(f"G must have shape (m, {n}), got {G.shape}")
     m = G.shape[0]
     if h is None:
         raise ValueError("h is required when G is given")
-    h = jnp.asarray(h, dtype)
+    h = as_dtype(h, dtype)
     if h.shape != (m,):
         raise ValueError(f"h must have shape ({m},) to match G, got {h.shape}")
     if (A is None) != (b is None):
         raise ValueError("A and b must be given together")
     if A is None:
-        A = jnp.zeros((0, n), dtype)
-        b = jnp.zeros((0,), dtype)
-    A = jnp.asarray(A, dtype)
+        A = np.zeros((0, n), dtype)
+        b = np.zeros((0,), dtype)
+    A = as_dtype(A, dtype)
     if A.ndim != 2 or A.shape[1] != n:
         raise ValueError(f"A must have shape (p, {n}), got {A.shape}")
-    b = jnp.asarray(b, dtype)
+    b = as_dtype(b, dtype)
     if b.shape != (A.shape[0],):
         raise ValueError(f"b must have shape ({A.shape[0]},) to match A, got {b.shape}")
     if _is_concrete(P):
@@ -135,17 +131,16 @@ def solve_qp(P, q, G, h, A=None, b=None, *, method: str = "active_set",
     m, p = G.shape[0], A.shape[0]
     warm = init is not None
     if warm:
-        y0_ineq = jnp.asarray(init.y_ineq, dtype)
-        y0_eq = jnp.asarray(init.y_eq, dtype)
+        y0_ineq = as_dtype(init.y_ineq, dtype)
+        y0_eq = as_dtype(init.y_eq, dtype)
         if y0_ineq.shape != (m,) or y0_eq.shape != (p,):
             raise ValueError(
                 f"init must come from a problem with m={m}, p={p}; got y_ineq "
                 f"{y0_ineq.shape}, y_eq {y0_eq.shape}")
         y0_ineq = jax.lax.stop_gradient(y0_ineq)
         y0_eq = jax.lax.stop_gradient(y0_eq)
-    else:
-        y0_ineq = jnp.zeros((m,), dtype)
-        y0_eq = jnp.zeros((p,), dtype)
+    else:  # zeros made inside the compiled program (no eager dispatch)
+        y0_ineq = y0_eq = None
 
     if method == "active_set":
         tol = _as.default_tol(dtype) if tol is None else float(tol)
@@ -161,6 +156,9 @@ def solve_qp(P, q, G, h, A=None, b=None, *, method: str = "active_set",
 @partial(jax.jit, static_argnames=("method", "warm", "max_iter", "tol"))
 def _solve(P, q, G, h, A, b, y0_ineq, y0_eq, *, method, warm, max_iter, tol):
     # jitted so that eager calls run as one compiled program (inlined under an outer jit).
+    if not warm:
+        y0_ineq = jnp.zeros(h.shape, q.dtype)
+        y0_eq = jnp.zeros(b.shape, q.dtype)
     eps = _as.default_eps(q.dtype)
     if method == "active_set":
         def single(P, q, G, h, A, b, yi, ye):

@@ -91,6 +91,9 @@ def _batched_forward(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, e
 
 @partial(jax.jit, static_argnames=("warm", "max_iter", "tol", "chunk"))
 def _solve_batch(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, chunk):
+    if not warm:
+        y0_ineq = jnp.zeros(h.shape, q.dtype)
+        y0_eq = jnp.zeros(b.shape, q.dtype)
     eps = _as.default_eps(q.dtype)
     forward = partial(_batched_forward, warm=warm, max_iter=max_iter, tol=tol, eps=eps,
                       chunk=chunk)
@@ -98,33 +101,55 @@ def _solve_batch(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, chunk
         P, q, G, h, A, b, y0_ineq, y0_eq)
 
 
-def _validate_batch(P, q, G, h, A, b):
-    """Shapes (and, for concrete data, positivity of ``P``); one floating dtype."""
-    arrs = [x for x in (P, q, G, h, A, b) if x is not None]
-    dtype = jnp.result_type(*(jnp.asarray(x).dtype for x in arrs))
+def common_float_dtype(*arrs):
+    """The one floating dtype the data are solved in (integers promote to float32)."""
+    def dtype_of(x):
+        if isinstance(x, (jax.Array, jax.core.Tracer)):
+            return x.dtype
+        if isinstance(x, np.ndarray):  # no transfer just to read the dtype
+            return jax.dtypes.canonicalize_dtype(x.dtype)
+        return jnp.asarray(x).dtype  # lists, scalars: as JAX would type them
+
+    dtype = jnp.result_type(*(dtype_of(x) for x in arrs if x is not None))
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(dtype, jnp.float32)
-    q = jnp.asarray(q, dtype)
+    return dtype
+
+
+def as_dtype(x, dtype):
+    """``x`` as an array of ``dtype``: unchanged when it already is one (a JAX or NumPy array:
+    the compiled solver takes both), else ``jnp.asarray(x, dtype)``. An eager conversion or
+    transfer costs tens of microseconds, as much as a small batch's whole solve."""
+    if isinstance(x, (jax.Array, jax.core.Tracer, np.ndarray)) and x.dtype == dtype:
+        return x
+    return jnp.asarray(x, dtype)
+
+
+def _validate_batch(P, q, G, h, A, b):
+    """Shapes (and, for concrete data, positivity of ``P``); one floating dtype. Absent
+    ``A, b`` become empty NumPy arrays (no device dispatch)."""
+    dtype = common_float_dtype(P, q, G, h, A, b)
+    q = as_dtype(q, dtype)
     if q.ndim != 2:
         raise ValueError(f"q must have shape (B, n), got {q.shape}")
     B, n = q.shape
     if B == 0:
         raise ValueError("q must hold at least one problem (B >= 1), got B = 0")
-    P = jnp.asarray(P, dtype)
+    P = as_dtype(P, dtype)
     if P.shape not in ((B, n), (B, n, n)):
         raise ValueError(f"P must have shape ({B}, {n}) (diagonals) or ({B}, {n}, {n}), "
                          f"got {P.shape}")
-    G = jnp.asarray(G, dtype)
+    G = as_dtype(G, dtype)
     if G.ndim != 3 or G.shape[0] != B or G.shape[2] != n:
         raise ValueError(f"G must have shape ({B}, m, {n}), got {G.shape}")
     m = G.shape[1]
-    h = jnp.asarray(h, dtype)
+    h = as_dtype(h, dtype)
     if h.shape != (B, m):
         raise ValueError(f"h must have shape ({B}, {m}) to match G, got {h.shape}")
     if (A is None) != (b is None):
         raise ValueError("A and b must be given together")
-    A = jnp.zeros((B, 0, n), dtype) if A is None else jnp.asarray(A, dtype)
-    b = jnp.zeros((B, 0), dtype) if b is None else jnp.asarray(b, dtype)
+    A = np.zeros((B, 0, n), dtype) if A is None else as_dtype(A, dtype)
+    b = np.zeros((B, 0), dtype) if b is None else as_dtype(b, dtype)
     if A.ndim != 3 or A.shape[0] != B or A.shape[2] != n:
         raise ValueError(f"A must have shape ({B}, p, {n}), got {A.shape}")
     if b.shape != A.shape[:2]:
@@ -172,15 +197,14 @@ def solve_qp_batch(P, q, G, h, A=None, b=None, *, init: QPSolution | None = None
     dtype = q.dtype
     warm = init is not None
     if warm:
-        y0_ineq = jnp.asarray(init.y_ineq, dtype)
-        y0_eq = jnp.asarray(init.y_eq, dtype)
+        y0_ineq = as_dtype(init.y_ineq, dtype)
+        y0_eq = as_dtype(init.y_eq, dtype)
         if y0_ineq.shape != (B, m) or y0_eq.shape != (B, p):
             raise ValueError(f"init must hold y_ineq ({B}, {m}) and y_eq ({B}, {p}); got "
                              f"{y0_ineq.shape} and {y0_eq.shape}")
         y0_ineq, y0_eq = lax.stop_gradient(y0_ineq), lax.stop_gradient(y0_eq)
-    else:
-        y0_ineq = jnp.zeros((B, m), dtype)
-        y0_eq = jnp.zeros((B, p), dtype)
+    else:  # zeros made inside the compiled program (no eager dispatch)
+        y0_ineq = y0_eq = None
     if int(chunk) < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk}")
     tol = _as.default_tol(dtype) if tol is None else float(tol)
