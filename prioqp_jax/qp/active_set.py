@@ -520,13 +520,15 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
     the second output (``int32``) is then ``NEEDS_SAFEGUARD`` for problems it could not
     certify, which the caller must solve again with ``fallback=True`` (the batch path does
     this on the few flagged lanes only). With ``fallback=True`` it is ``DONE``.
-    ``defer_qr=True`` (float32 fast path only): an ill-conditioned face is not re-solved by
-    QR here but returned as ``NEEDS_QR``, for the caller to solve again with
-    ``defer_qr=False`` on those lanes only (about 13 % of the paper family: under ``vmap``
-    the QR would otherwise run for every lane of a chunk), or with ``face_only=True``:
-    then the warm start must be the fast path's own result, whose face is re-solved by QR
-    without pivoting again (``NEEDS_SAFEGUARD`` where the QR point misses ``5 tol``;
-    ``iterations`` is then 0, the caller keeps the fast path's count).
+    ``defer_qr=True`` (with ``fallback=False``): a face to be re-solved by QR is not
+    re-solved here but returned as ``NEEDS_QR``, for the caller to solve again with
+    ``defer_qr=False`` on those lanes only, or with ``face_only=True``: then the warm start
+    must be the fast path's own result, whose face is re-solved by QR without pivoting
+    again (``NEEDS_SAFEGUARD`` where the QR point misses ``5 tol``; ``iterations`` is then
+    0, the caller keeps the fast path's count). In float32 those are the ill-conditioned
+    faces (about 13 % of the paper family: under ``vmap`` the QR would otherwise run for
+    every lane of a chunk); in float64 the faces the fast path could not certify (about
+    0.5 %: dependent active rows), which would otherwise go to the safeguarded path.
 
     Args:
         P: ``(n,)`` or ``(n, n)``.  q: ``(n,)``.  G: ``(m, n)``.  h: ``(m,)``.
@@ -603,6 +605,12 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
         # Certified with a margin (the final status allows 50 tol): the tableau accumulates
         # rounding, so borderline points get the safeguarded refinement below.
         fast = done_f & (err_f <= 5 * tol) & jnp.all(jnp.isfinite(zt_f))
+        if defer_qr and not face_only and not _low_precision(dtype):
+            # float64: what the tableau polish cannot certify are (nearly always) faces with
+            # dependent active rows, whose regularized inverse has entries ~1/eps; the QR
+            # face solve from the fast path's own face settles most of them at a fraction
+            # of the safeguarded path's cost (benchmarks/README_qp.md)
+            needs_qr = ~fast
         if fallback:
             w, it, conv, infeas = dual_active_set(
                 sq.H, sq.c, sq.Cq, is_eq, w_f, is_eq | (w_f > 0), eps=eps, tol=tol,

@@ -8,14 +8,17 @@ throughput on a CPU:
    polish, :mod:`prioqp_jax.qp.pivot`) only as long as its own slowest problem, and stays in
    cache. A vmapped ``while_loop`` runs every lane as long as the slowest one, so small
    chunks keep a rare long pivot sequence from holding up the whole batch.
-2. *float32: QR on ill-conditioned faces only.* In float32 the fast path flags faces whose
-   Gram matrix is ill-conditioned (``NEEDS_QR``, see :mod:`prioqp_jax.qp.active_set`);
-   those lanes are gathered, ``B/16`` per round, and re-solved with the QR face solve.
-3. *Safeguarded path on the rest only.* The few problems the fast path cannot certify
-   (dependent active rows at roundoff level, huge multipliers, infeasibility, ...) are
-   gathered into a small buffer (``jnp.nonzero`` with a static size) and solved by the full
-   single-instance solver, as many rounds as needed; ``vmap(solve_qp)`` instead runs the
-   safeguarded path for a whole batch whenever one lane needs it.
+2. *QR face solves on the lanes that need them only.* The fast path flags (``NEEDS_QR``,
+   see :mod:`prioqp_jax.qp.active_set`) the faces to re-solve by the QR face solve, from
+   its own face: in float32 those whose Gram matrix is ill-conditioned (gathered ``B/16``
+   per round), in float64 those it could not certify (dependent active rows, ~0.5 % of the
+   paper family; a small buffer per round).
+3. *Safeguarded path on the rest only.* The few problems still not certified (dependent
+   active rows at roundoff level, huge multipliers, infeasibility, ...) are gathered into a
+   small buffer (``jnp.nonzero`` with a static size) and solved by the full single-instance
+   solver, as many rounds as needed. ``vmap(solve_qp)`` runs this same program (its
+   ``custom_vmap`` rule), so one hard lane does not make the whole batch take the
+   safeguarded path.
 
 Reverse-mode derivatives use the same implicit KKT differentiation as ``solve_qp``
 (:mod:`prioqp_jax.qp.diff`), vmapped.
@@ -68,20 +71,23 @@ def _batched_forward(P, q, G, h, A, b, y0_ineq, y0_eq, *, warm, max_iter, tol, e
     fast = jax.vmap(partial(staged, fallback=False, defer_qr=True))
     sol, stage = chunked(fast, args, chunk)
 
-    # 2. float32: those faces re-solved with the QR, on the lanes that need it only, in
-    #    rounds of B/16 lanes (about 15 % of the paper family needs it; inline, every chunk
-    #    with one such lane paid for 32), starting from the fast path's own face (no second
-    #    pivoting) and keeping its pivot count
+    # 2. those faces re-solved with the QR, on the lanes that need it only, starting from
+    #    the fast path's own face (no second pivoting) and keeping its pivot count. float32:
+    #    the ill-conditioned faces, in rounds of B/16 lanes (about 15 % of the paper family;
+    #    inline, every chunk with one such lane paid for all of it); float64: the faces the
+    #    fast path could not certify (about 0.5 %), a small buffer at a time
     if _as._low_precision(q.dtype):
         size = min(B, max(chunk, B // 16 // chunk * chunk))
-        qr = jax.vmap(partial(staged, warm=True, fallback=False, face_only=True))
+    else:
+        size = min(B, _FALLBACK_BUFFER)
+    qr = jax.vmap(partial(staged, warm=True, fallback=False, face_only=True))
 
-        def qr_round(P, q, G, h, A, b, y_ineq, y_eq, iterations):
-            sub, sub_stage = chunked(qr, (P, q, G, h, A, b, y_ineq, y_eq), chunk)
-            return sub._replace(iterations=iterations), sub_stage
+    def qr_round(P, q, G, h, A, b, y_ineq, y_eq, iterations):
+        sub, sub_stage = chunked(qr, (P, q, G, h, A, b, y_ineq, y_eq), chunk)
+        return sub._replace(iterations=iterations), sub_stage
 
-        sol, stage = _in_rounds(qr_round, args[:6] + (sol.y_ineq, sol.y_eq, sol.iterations),
-                                sol, stage, _as.NEEDS_QR, size)
+    sol, stage = _in_rounds(qr_round, args[:6] + (sol.y_ineq, sol.y_eq, sol.iterations),
+                            sol, stage, _as.NEEDS_QR, size)
 
     # 3. safeguarded path on the flagged lanes, a small buffer at a time
     full = jax.vmap(partial(staged, fallback=True))
