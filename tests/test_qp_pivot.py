@@ -155,3 +155,37 @@ def test_nested_vmap_and_unbatched_arguments():
     for i in range(4):
         one = solve_qp(P[0], q[i], G[i], h[i])
         np.testing.assert_allclose(shared.z[i], one.z, atol=1e-12)
+
+
+def test_float64_faces_the_fast_path_cannot_certify_are_settled_by_the_qr_stage():
+    """float64: the fast path flags what its tableau polish cannot certify (dependent active
+    rows: the regularized face inverse has entries ~1/eps) for the QR face solve, which
+    settles them from the fast path's own face; solve_qp_batch then matches DAQP there."""
+    rng = np.random.default_rng(0)
+    B = 2048
+    batch = controller_family(rng, B, 6, 4, repeat=0)
+    d = [jnp.asarray(x) for x in batch[:4]]
+    m = d[2].shape[1]
+    A, b, ye = jnp.zeros((B, 0, d[1].shape[1])), jnp.zeros((B, 0)), jnp.zeros((B, 0))
+    eps, tol = _as.default_eps(jnp.float64), _as.default_tol(jnp.float64)
+    max_iter = _as.default_max_iter(m, 0)
+
+    def staged(warm, y0, **kw):
+        return jax.jit(jax.vmap(lambda *a: _as.solve_active_set_staged(
+            *a, warm, max_iter=max_iter, tol=tol, eps=eps, fallback=False, **kw)))(
+            *d, A, b, y0, ye)
+
+    fast, stage = staged(False, jnp.zeros((B, m)), defer_qr=True)
+    stage = np.asarray(stage)
+    flagged = np.flatnonzero(stage == _as.NEEDS_QR)
+    assert len(flagged) >= 3 and not np.any(stage == _as.NEEDS_SAFEGUARD), np.bincount(stage)
+    qr, qr_stage = staged(True, fast.y_ineq, face_only=True)
+    assert np.all(np.asarray(qr_stage)[flagged] == _as.DONE)
+    sol = solve_qp_batch(*d)
+    assert np.all(np.asarray(sol.status)[flagged] == QPStatus.SOLVED)
+    # (the same QR solve; gathered into other lane counts it may round differently)
+    np.testing.assert_allclose(np.asarray(sol.z)[flagged], np.asarray(qr.z)[flagged],
+                               rtol=1e-12, atol=1e-14)
+    sub = type(batch)(*(np.asarray(x)[flagged] for x in batch))
+    r = compare_to_reference(sub, np.asarray(sol.z)[flagged], np.asarray(sol.status)[flagged])
+    assert r["disagree"] == 0 and r["agree"] + r["certified"] == len(flagged), r
