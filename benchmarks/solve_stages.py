@@ -20,7 +20,9 @@ on a sample. The stages run interleaved (``--rounds`` rounds, best of each) so t
 noise hits them alike. Timed, a stage returns one checksum per problem of everything it
 and the stages before it computed (writing a whole tableau back to memory would cost more
 than computing it), except ``fast_path``, which writes its solution as the public call does.
-The JSON has microseconds per QP, each stage's increment and the Gram product's GFLOP/s.
+The JSON has microseconds per QP, each stage's increment and the Gram product's GFLOP/s,
+and the scaled rows plus their Gram product written four ways (XLA's batched ``dot``, an
+unrolled multiply-add, a broadcast-reduce, the chunk as the minor axis), checked to agree.
 
     taskset -c 0 python benchmarks/solve_stages.py --out results/benchmarks   # one core
 """
@@ -84,6 +86,54 @@ def stage_functions(m, n, tol, eps, max_iter):
 
     return dict(read=read, gram=gram, scale=scale, pivot=pivot, polish=polish,
                 fast_path=fast_path)
+
+
+def gram_variants():
+    """The Gram product ``C~ C~'`` of ``(k, n)`` scaled rows, written four ways."""
+    def dot(Ct):
+        return Ct @ Ct.T
+
+    def unrolled(Ct):  # n broadcast multiply-adds, one elementwise kernel
+        return sum(Ct[:, j, None] * Ct[None, :, j] for j in range(Ct.shape[1]))
+
+    def broadcast_reduce(Ct):
+        return jnp.sum(Ct[:, None, :] * Ct[None, :, :], axis=-1)
+
+    return dict(dot=dot, unrolled=unrolled, broadcast_reduce=broadcast_reduce)
+
+
+def batch_minor_gram(Ct):
+    """The same for a chunk ``(C, k, n)``, computed with the chunk as the minor axis."""
+    t = jnp.transpose(Ct, (1, 2, 0))  # (k, n, C)
+    H = sum(t[:, None, j, :] * t[None, :, j, :] for j in range(t.shape[1]))
+    return jnp.transpose(H, (2, 0, 1))
+
+
+def time_gram_variants(data, chunk, rounds):
+    """Microseconds per QP of the scaled rows plus each Gram variant (chunked, checked to
+    agree with ``dot`` to 1e-13 relative first), interleaved rounds."""
+    def rows(P, G):
+        return G / jnp.sqrt(P)[:, None, :]
+
+    fns = {name: jax.jit(lambda P, G, g=g: chunked(
+        jax.vmap(lambda P, G: jnp.sum(g(G / jnp.sqrt(P)[None, :]))), (P, G), chunk))
+        for name, g in gram_variants().items()}
+    fns["batch_minor"] = jax.jit(lambda P, G: chunked(
+        lambda P, G: jnp.sum(batch_minor_gram(rows(P, G)), axis=(1, 2)), (P, G), chunk))
+    P, G = data[0], data[2]
+    ref = np.asarray(fns["dot"](P, G))
+    for name, f in fns.items():
+        if not np.allclose(np.asarray(f(P, G)), ref, rtol=1e-13, atol=0):
+            raise SystemExit(f"Gram variant {name} disagrees with dot")
+    times = {k: [] for k in fns}
+    for _ in range(rounds):
+        for name, f in fns.items():
+            t = time.perf_counter()
+            jax.block_until_ready(f(P, G))
+            times[name].append(time.perf_counter() - t)
+    B = P.shape[0]
+    best = {k: min(v) for k, v in times.items()}
+    return {k: dict(us_per_qp=t / B * 1e6, ratio_to_dot=t / best["dot"]) for k, t in best.items()}
 
 
 def main():
@@ -155,6 +205,9 @@ def main():
     gram_s = (res["stages"]["gram"]["us_per_qp"] - res["stages"]["read"]["us_per_qp"]) * 1e-6
     res["gram_gflops"] = 2 * m * m * n / gram_s / 1e9 if gram_s > 0 else None
     print(f"Gram product (+ scaled rows): {res['gram_gflops'] or float('nan'):.2f} GFLOP/s")
+    res["gram_variants"] = time_gram_variants(data, args.chunk, args.rounds)
+    for name, r in res["gram_variants"].items():
+        print(f"  Gram {name:16s} {r['us_per_qp']:6.3f} us/QP  x{r['ratio_to_dot']:.2f} of dot")
     path = os.path.join(args.out, "solve_stages.json")
     with open(path, "w") as f:
         json.dump(res, f, indent=1)

@@ -1,0 +1,124 @@
+"""A/B: ``solve_qp_batch`` of a git revision against the working tree, in one process.
+
+On a shared machine the same code runs at rates 1.5x apart from one process to the next,
+so a change of a few percent only shows when both versions run in the same process, in
+alternating rounds. This script exports ``prioqp_jax`` at ``--rev`` (``git archive``) under
+another package name, imports it next to the working tree's package, checks the answers
+first (statuses, ``z``, and where ``z`` differs, both against DAQP), then times the two in
+``--rounds`` alternating rounds on the paper family (N = 6, M = 4) and reports the ratio of
+the working tree's time to the revision's per round (median and range) and of the best
+times. Writes ``ab_revision.json``.
+
+    taskset -c 0 python benchmarks/ab_revision.py --rev HEAD~1 --out results/benchmarks
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import re
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import prioqp_jax  # noqa: E402
+from prioqp_jax.qp.problems import controller_family, reference_solve, relative_error  # noqa: E402
+
+_REPO = Path(__file__).resolve().parents[1]
+_ALIAS = "prioqp_jax_rev"
+
+
+def import_revision(rev: str, into: str):
+    """``prioqp_jax`` as of ``rev``, importable as ``prioqp_jax_rev`` (imports rewritten)."""
+    try:
+        tar = subprocess.run(["git", "-C", str(_REPO), "archive", rev, "prioqp_jax"],
+                             check=True, capture_output=True).stdout
+    except subprocess.CalledProcessError as e:
+        raise SystemExit(f"--rev {rev!r}: {e.stderr.decode().strip()}") from None
+    with tarfile.open(fileobj=io.BytesIO(tar)) as t:
+        t.extractall(into, filter="data")
+    pkg = Path(into) / _ALIAS
+    (Path(into) / "prioqp_jax").rename(pkg)
+    for f in pkg.rglob("*.py"):
+        f.write_text(re.sub(r"\bprioqp_jax\b", _ALIAS, f.read_text()))
+    sys.path.insert(0, into)
+    import importlib
+
+    return importlib.import_module(_ALIAS)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rev", default="HEAD", help="git revision to compare against")
+    ap.add_argument("--batch", type=int, default=32768)
+    ap.add_argument("--rounds", type=int, default=15)
+    ap.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    ap.add_argument("--out", default="results/benchmarks/")
+    args = ap.parse_args()
+    if args.batch < 1 or args.rounds < 1:
+        raise SystemExit("--batch and --rounds must be positive")
+    os.makedirs(args.out, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        old = import_revision(args.rev, tmp)
+        B = args.batch
+        fam = controller_family(np.random.default_rng(0), B, 6, 4, repeat=0)
+        data = [jnp.asarray(x, args.dtype) for x in fam[:4]]
+        fns = {"rev": lambda: old.solve_qp_batch(*data),
+               "tree": lambda: prioqp_jax.solve_qp_batch(*data)}
+        out = {k: jax.block_until_ready(f()) for k, f in fns.items()}
+
+        # answers first
+        z = {k: np.asarray(v.z, np.float64) for k, v in out.items()}
+        same_status = bool(np.array_equal(np.asarray(out["rev"].status),
+                                          np.asarray(out["tree"].status)))
+        changed = np.flatnonzero(np.any(z["rev"] != z["tree"], axis=1))
+        check = dict(same_status=same_status, lanes_with_other_z=int(len(changed)),
+                     max_abs_dz=float(np.max(np.abs(z["rev"] - z["tree"]))))
+        if len(changed):
+            sub = changed[:300]
+            X = np.array([reference_solve(*(a[k] for a in fam[:4]))[0] for k in sub])
+            tol = 1e-8 if args.dtype == "float64" else 1e-4
+            for k in fns:
+                e = relative_error(z[k][sub], X)
+                check[f"{k}_vs_daqp"] = dict(n=int(len(sub)), within_tol=int(np.sum(e <= tol)),
+                                             tol=tol, max_rel_err=float(np.max(e)))
+        print("answers:", check)
+
+        times = {k: [] for k in fns}
+        for _ in range(args.rounds):
+            for k, f in fns.items():
+                t = time.perf_counter()
+                jax.block_until_ready(f())
+                times[k].append(time.perf_counter() - t)
+    ratio = np.array(times["tree"]) / np.array(times["rev"])
+    res = dict(rev=args.rev, batch=B, dtype=args.dtype, rounds=args.rounds,
+               devices=[str(d) for d in jax.devices()], load_avg=os.getloadavg(),
+               answers=check,
+               qp_per_s={k: B / min(v) for k, v in times.items()},
+               tree_over_rev_time=dict(per_round_median=float(np.median(ratio)),
+                                       per_round_min=float(ratio.min()),
+                                       per_round_max=float(ratio.max()),
+                                       best=min(times["tree"]) / min(times["rev"])))
+    print(f"{args.rev}: {res['qp_per_s']['rev']:,.0f} QP/s, working tree: "
+          f"{res['qp_per_s']['tree']:,.0f} QP/s; working tree / {args.rev} time per round: "
+          f"median {np.median(ratio):.3f} (range {ratio.min():.3f}-{ratio.max():.3f})")
+    path = os.path.join(args.out, "ab_revision.json")
+    with open(path, "w") as f:
+        json.dump(res, f, indent=1)
+    print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()
