@@ -32,8 +32,9 @@ def _is_concrete(x) -> bool:
 def validate_qp(P, q, G, h, A=None, b=None):
     """Check shapes (always) and, for concrete arrays, that ``P`` is positive definite.
 
-    Returns the arrays converted to one floating dtype, ``A``/``b`` replaced by empty arrays
-    when absent. Raises ``ValueError`` naming the offending argument.
+    Returns the arrays in one floating dtype (JAX or NumPy arrays already of that dtype are
+    returned as they are, anything else as a JAX array), ``A``/``b`` replaced by empty NumPy
+    arrays when absent. Raises ``ValueError`` naming the offending argument.
     """
     dtype = common_float_dtype(P, q, G, h, A, b)
     q = as_dtype(q, dtype)
