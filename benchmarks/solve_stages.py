@@ -5,19 +5,21 @@ Each stage is the same chunked program (``lax.map`` over chunks of ``--chunk`` p
 more step of the method, on the paper family (N = 6, M = 4: 16 variables, 10 rows):
 
 * ``read``: the inputs only (the cost of streaming them through the chunks);
-* ``gram``: + the scaled rows ``C~ = G / sqrt(p)`` and the dual Hessian ``C~ C~'``;
+* ``gram``: + the rows in the metric of the Hessian, ``G / sqrt(p)``, and their Gram product;
 * ``scale``: + the rest of the scaling (row norms, data scale, dual linear term);
 * ``pivot``: + principal pivoting on the regularized dual (:mod:`prioqp_jax.qp.pivot`);
 * ``polish``: + the tableau polish (one refinement step on the face);
 * ``fast_path``: the library's fast path (adds the finiteness checks, the unscaling, the
   statuses and the KKT residual);
-* ``solve_qp_batch``: the public call (adds the gathered safeguarded path and the dispatch).
+* ``solve_qp_batch``: the public call (adds the gathered QR and safeguarded re-solves and
+  the dispatch).
 
-Before timing, the stages' outputs are checked against the library: ``pivot`` reproduces
-the fast path's multipliers bit for bit, ``fast_path`` reproduces ``solve_qp_batch``'s ``z``
-bit for bit on the lanes the fast path certifies, and ``solve_qp_batch`` agrees with DAQP
-on a sample. The stages run interleaved (``--rounds`` rounds, best of each) so that machine
-noise hits them alike. Timed, a stage returns one checksum per problem of everything it
+Before timing, the stages' outputs are checked against the library: on the lanes the fast
+path certifies, ``polish`` (and so the stages it builds on) reproduces the fast path's
+multipliers bit for bit, ``pivot`` has finished, and ``fast_path`` reproduces
+``solve_qp_batch``'s ``z`` bit for bit; ``solve_qp_batch`` agrees with DAQP on a sample.
+The stages run interleaved (``--rounds`` rounds, best of each) so that machine noise hits
+them alike. Timed, a stage returns one checksum per problem of everything it
 and the stages before it computed (writing a whole tableau back to memory would cost more
 than computing it), except ``fast_path``, which writes its solution as the public call does.
 The JSON has microseconds per QP, each stage's increment and the Gram product's GFLOP/s,

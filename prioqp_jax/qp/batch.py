@@ -40,8 +40,9 @@ from prioqp_jax.qp.solution import QPSolution
 
 __all__ = ["solve_qp_batch"]
 
-# Problems per round of the safeguarded path (static): typically well under 1 % of a batch
-# needs it, so one small round suffices; more rounds run if needed.
+# Problems per round of the safeguarded path and of float64's QR stage (static): typically
+# well under 1 % of a batch needs either, so a few small rounds suffice (rounds of 32 or 256
+# for the QR stage were no faster, benchmarks/README_qp.md); more rounds run if needed.
 _FALLBACK_BUFFER = 64
 
 
