@@ -652,7 +652,8 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
             ),
         ),
     ).astype(jnp.int32)
-    res = kkt_residual(P_safe, q_s, jnp.where(good, G, 0.0), jnp.where(good, h, 1.0),
-                       jnp.where(good, A, 0.0), jnp.where(good, b, 0.0), z, y_ineq, y_eq)
+    # On the raw data, then masked: a bad problem (z = y = 0 on the trivial stand-in) has
+    # residual 0, and masking the scalar spares copying every row through a select.
+    res = jnp.where(good, kkt_residual(P, q, G, h, A, b, z, y_ineq, y_eq), 0.0)
     return QPSolution(z=z, y_ineq=y_ineq, y_eq=y_eq, status=status,
                       iterations=it.astype(jnp.int32), kkt_residual=res), stage
