@@ -142,7 +142,8 @@ def principal_pivoting2(H, c, is_eq, W0, *, eps, tol, max_pivots):
 
 def principal_pivoting_onehot(H, c, is_eq, W0, *, eps, tol, max_pivots):
     """Variant ``one_hot``: the library kernel before the sixth session (on the library's
-    loop state; its former total-pivot counter changed no pivot)."""
+    loop state and rank-one update; its former total-pivot counter changed no pivot): the
+    pivot's column, value, ``v_kk`` and side by one-hot contractions, ``argmin``/``argmax``."""
     k, dtype, iota, T0, forced, tiny = _prologue(H, c, is_eq, W0, eps)
     State = _pivot._State
 
@@ -162,29 +163,14 @@ def principal_pivoting_onehot(H, c, is_eq, W0, *, eps, tol, max_pivots):
         eb = iota == st.kk
         e = eb.astype(dtype)
         col = jnp.sum(st.T * e[None, :], axis=1)
-        piv = jnp.sum(col * e)
-        vk = jnp.sum(st.v * e)
-        in_k = jnp.any(st.basis & eb)
-        sgn = jnp.where(st.basis == in_k, 1.0, -1.0).astype(dtype)
-        ok = jnp.isfinite(piv) & (piv > tiny)
-        ip = 1.0 / jnp.where(ok, piv, 1.0)
-        u = col + e
-        rho = jnp.where(eb, -ip, sgn * col * ip)
-        T = jnp.where(eb[None, :], -e[:, None], st.T) - u[:, None] * rho[None, :]
-        v = jnp.where(eb, -vk * ip, st.v - col * (vk * ip))
-        basis = st.basis ^ eb
-        tried = st.tried | (eb & forced)
-        it = st.it + (~st.by_force).astype(jnp.int32)
-        return State(T, v, basis, tried, it, ~ok, *select(v, basis, tried, it))
+        T, v, basis, tried, it, broken = _pivot._pivot_step(
+            st, col, jnp.sum(col * e), jnp.sum(st.v * e), jnp.any(st.basis & eb), forced, tiny)
+        return State(T, v, basis, tried, it, broken, *select(v, basis, tried, it))
 
     b0 = jnp.zeros((k,), bool)
     z0 = jnp.zeros((), jnp.int32)
-    st = lax.while_loop(cond, body, State(T0, c, b0, b0, z0, jnp.zeros((), bool),
-                                          *select(c, b0, b0, z0)))
-    w = jnp.where(st.basis, st.v, 0.0)
-    w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
-    return PivotResult(w=w, basis=st.basis, T=st.T, iterations=st.it,
-                       done=~st.act & ~st.broken & jnp.all(jnp.isfinite(st.v)))
+    return _pivot._pivot_result(lax.while_loop(cond, body, State(
+        T0, c, b0, b0, z0, jnp.zeros((), bool), *select(c, b0, b0, z0))), is_eq)
 
 
 class _S3(NamedTuple):

@@ -597,20 +597,20 @@ def solve_active_set_staged(P, q, G, h, A, b, y0_ineq, y0_eq, warm, *, max_iter,
             if _low_precision(dtype):
                 face = pr.basis[:, None] & pr.basis[None, :]
                 ill = jnp.max(jnp.where(face, jnp.abs(pr.T), 0.0)) > _ILL_CONDITIONED_FACE
-                if defer_qr:
-                    needs_qr = ill
-                else:
+                if not defer_qr:
                     zt_f, w_f, err_f = _prefer_qr(sq, w_f, tol, (zt_f, w_f, err_f), ill)
         w_f = jnp.where(jnp.isfinite(w_f), w_f, 0.0)
         # Certified with a margin (the final status allows 50 tol): the tableau accumulates
         # rounding, so borderline points get the safeguarded refinement below.
         fast = done_f & (err_f <= 5 * tol) & jnp.all(jnp.isfinite(zt_f))
-        if defer_qr and not face_only and not _low_precision(dtype):
-            # float64: what the tableau polish cannot certify are (nearly always) faces with
-            # dependent active rows, whose regularized inverse has entries ~1/eps; the QR
-            # face solve from the fast path's own face settles most of them at a fraction
-            # of the safeguarded path's cost (benchmarks/README_qp.md)
-            needs_qr = ~fast
+        if defer_qr and not face_only:
+            # The faces the caller re-solves by QR. float32: the ill-conditioned ones (a
+            # Gram-based point loses kappa(H_aa) ulp). float64: what the tableau polish
+            # cannot certify, (nearly always) faces with dependent active rows, whose
+            # regularized inverse has entries ~1/eps; the QR face solve from the fast
+            # path's own face settles them at a fraction of the safeguarded path's cost
+            # (benchmarks/README_qp.md).
+            needs_qr = ill if _low_precision(dtype) else ~fast
         if fallback:
             w, it, conv, infeas = dual_active_set(
                 sq.H, sq.c, sq.Cq, is_eq, w_f, is_eq | (w_f > 0), eps=eps, tol=tol,

@@ -104,7 +104,7 @@ def differentiable(forward, *, eps, act_tol=0.0, batched=False):
         grads = kkt_vjp(P, q, G, h, A, b, sol, gz, gy_ineq, gy_eq, eps=eps, act_tol=act_tol)
         # A failed solve has no meaningful derivative: zeros rather than garbage. (Per
         # problem, inside the chunks: a separate pass over the batch's G_bar costs more.)
-        return tuple(jnp.where(sol.status == 0, g, 0.0) for g in grads)
+        return tuple(jnp.where(sol.solved, g, 0.0) for g in grads)
 
     # Batched, the backward runs in chunks like the forward (its forced pivots are a
     # while loop too): measured 1.3x faster than one vmap over 4,096 lanes.

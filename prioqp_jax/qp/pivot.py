@@ -127,31 +127,42 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
         return st.act & ~st.broken & (st.by_force | (st.it < max_pivots))
 
     def body(st: _State) -> _State:
-        eb = iota == st.kk
-        e = eb.astype(dtype)
         # dynamic indexing (a gather under vmap) rather than one-hot contractions: XLA
         # gathers one column in a fraction of the time it takes to reduce the whole tableau
         col = st.T[:, st.kk]
-        piv = col[st.kk]
-        vk = st.v[st.kk]
-        in_k = st.basis[st.kk]
-        sgn = jnp.where(st.basis == in_k, 1.0, -1.0).astype(dtype)
-        ok = jnp.isfinite(piv) & (piv > tiny)
-        ip = 1.0 / jnp.where(ok, piv, 1.0)
-        u = col + e
-        rho = jnp.where(eb, -ip, sgn * col * ip)
-        T = jnp.where(eb[None, :], -e[:, None], st.T) - u[:, None] * rho[None, :]
-        v = jnp.where(eb, -vk * ip, st.v - col * (vk * ip))
-        basis = st.basis ^ eb
-        tried = st.tried | (eb & forced)
-        it = st.it + (~st.by_force).astype(jnp.int32)
-        return _State(T, v, basis, tried, it, ~ok, *select(v, basis, tried, it))
+        T, v, basis, tried, it, broken = _pivot_step(st, col, col[st.kk], st.v[st.kk],
+                                                     st.basis[st.kk], forced, tiny)
+        return _State(T, v, basis, tried, it, broken, *select(v, basis, tried, it))
 
     basis0 = jnp.zeros((k,), bool)
     it0 = jnp.zeros((), jnp.int32)
     st0 = _State(T0, c, basis0, basis0, it0, jnp.zeros((), bool),
                  *select(c, basis0, basis0, it0))
-    st = lax.while_loop(cond, body, st0)
+    return _pivot_result(lax.while_loop(cond, body, st0), is_eq)
+
+
+def _pivot_step(st: _State, col, piv, vk, in_k, forced, tiny):
+    """The principal pivot on ``st.kk`` as a rank-one update (module docstring), given the
+    pivot's tableau column ``col (k,)``, value ``piv``, ``vk = v[kk]`` and side ``in_k``
+    (``kk`` in the basis). Returns ``(T, v, basis, tried, it, broken)`` of the next state;
+    ``broken`` flags a pivot that roundoff made non-positive (or non-finite)."""
+    k = col.shape[0]
+    dtype = col.dtype
+    eb = jnp.arange(k) == st.kk
+    e = eb.astype(dtype)
+    sgn = jnp.where(st.basis == in_k, 1.0, -1.0).astype(dtype)
+    ok = jnp.isfinite(piv) & (piv > tiny)
+    ip = 1.0 / jnp.where(ok, piv, 1.0)
+    u = col + e
+    rho = jnp.where(eb, -ip, sgn * col * ip)
+    T = jnp.where(eb[None, :], -e[:, None], st.T) - u[:, None] * rho[None, :]
+    v = jnp.where(eb, -vk * ip, st.v - col * (vk * ip))
+    it = st.it + (~st.by_force).astype(jnp.int32)
+    return T, v, st.basis ^ eb, st.tried | (eb & forced), it, ~ok
+
+
+def _pivot_result(st: _State, is_eq) -> PivotResult:
+    """The :class:`PivotResult` of the loop's final state."""
     done = ~st.act & ~st.broken & jnp.all(jnp.isfinite(st.v))
     w = jnp.where(st.basis, st.v, 0.0)
     w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
