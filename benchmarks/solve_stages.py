@@ -55,6 +55,24 @@ def checksum(tree):
     return sum(jnp.sum(x.astype(jnp.float64)) for x in jax.tree_util.tree_leaves(tree))
 
 
+def interleaved_times(fns, args, rounds):
+    """Seconds per call of each function, ``rounds`` alternating rounds after a warm-up."""
+    for f in fns.values():
+        jax.block_until_ready(f(*args))
+    times = {k: [] for k in fns}
+    for _ in range(rounds):
+        for name, f in fns.items():
+            t = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            times[name].append(time.perf_counter() - t)
+    return times
+
+
+def hessian_metric_rows(P, G):
+    """``G / sqrt(p)``: the rows in the metric of one problem's diagonal Hessian."""
+    return G / jnp.sqrt(P)[None, :]
+
+
 def stage_functions(m, n, tol, eps, max_iter):
     """Single-problem functions, one per cumulative stage. Each returns what it and the
     stages before it computed (a superset of the previous stage's outputs, so that the
@@ -66,7 +84,7 @@ def stage_functions(m, n, tol, eps, max_iter):
         return P, q, G, h
 
     def gram(P, q, G, h):
-        Ct = G / jnp.sqrt(P)[None, :]
+        Ct = hessian_metric_rows(P, G)
         return Ct, Ct @ Ct.T, P, q, h
 
     def scale(P, q, G, h):
@@ -114,25 +132,18 @@ def batch_minor_gram(Ct):
 def time_gram_variants(data, chunk, rounds):
     """Microseconds per QP of the scaled rows plus each Gram variant (chunked, checked to
     agree with ``dot`` to 1e-13 relative first), interleaved rounds."""
-    def rows(P, G):
-        return G / jnp.sqrt(P)[:, None, :]
-
     fns = {name: jax.jit(lambda P, G, g=g: chunked(
-        jax.vmap(lambda P, G: jnp.sum(g(G / jnp.sqrt(P)[None, :]))), (P, G), chunk))
+        jax.vmap(lambda P, G: jnp.sum(g(hessian_metric_rows(P, G)))), (P, G), chunk))
         for name, g in gram_variants().items()}
     fns["batch_minor"] = jax.jit(lambda P, G: chunked(
-        lambda P, G: jnp.sum(batch_minor_gram(rows(P, G)), axis=(1, 2)), (P, G), chunk))
+        lambda P, G: jnp.sum(batch_minor_gram(jax.vmap(hessian_metric_rows)(P, G)),
+                             axis=(1, 2)), (P, G), chunk))
     P, G = data[0], data[2]
     ref = np.asarray(fns["dot"](P, G))
     for name, f in fns.items():
         if not np.allclose(np.asarray(f(P, G)), ref, rtol=1e-13, atol=0):
             raise SystemExit(f"Gram variant {name} disagrees with dot")
-    times = {k: [] for k in fns}
-    for _ in range(rounds):
-        for name, f in fns.items():
-            t = time.perf_counter()
-            jax.block_until_ready(f(P, G))
-            times[name].append(time.perf_counter() - t)
+    times = interleaved_times(fns, (P, G), rounds)
     B = P.shape[0]
     best = {k: min(v) for k, v in times.items()}
     return {k: dict(us_per_qp=t / B * 1e6, ratio_to_dot=t / best["dot"]) for k, t in best.items()}
@@ -167,12 +178,11 @@ def main():
     # answers first
     full = stages["solve_qp_batch"](*data)
     fast, stage = outputs["fast_path"](*data)
-    _, pr = outputs["pivot"](*data)
     certified = np.asarray(stage) == _as.DONE
     if not np.array_equal(np.asarray(fast.z)[certified], np.asarray(full.z)[certified]):
         raise SystemExit("fast_path differs from solve_qp_batch on certified lanes")
     w_fast = np.asarray(fast.y_ineq)[certified]
-    sq, _, (_, w_pol, _) = outputs["polish"](*data)
+    sq, pr, (_, w_pol, _) = outputs["polish"](*data)
     y_pol = np.asarray(w_pol * sq.sigma[:, None] / sq.row_scale)[certified]
     if not np.array_equal(y_pol, w_fast):
         raise SystemExit("polish differs from the fast path's multipliers")
@@ -186,14 +196,7 @@ def main():
     print(f"checked: {certified.mean():.2%} of lanes certified by the fast path; "
           f"vs DAQP on {n_ref}: max rel err {np.max(err):.1e}")
 
-    times = {k: [] for k in stages}
-    for f in stages.values():
-        jax.block_until_ready(f(*data))
-    for _ in range(args.rounds):
-        for name, f in stages.items():
-            t = time.perf_counter()
-            jax.block_until_ready(f(*data))
-            times[name].append(time.perf_counter() - t)
+    times = interleaved_times(stages, data, args.rounds)
     res = dict(batch=B, chunk=args.chunk, n=int(n), m=int(m), rounds=args.rounds,
                devices=[str(d) for d in jax.devices()], load_avg=os.getloadavg(),
                certified_fraction=float(certified.mean()), stages={})
