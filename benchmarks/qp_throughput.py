@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 jax.config.update("jax_enable_x64", True)  # the benchmark is a script, not library code
 
 from prioqp_jax.qp import solve_qp, solve_qp_batch  # noqa: E402
-from prioqp_jax.qp.chunks import DEFAULT_CHUNK  # noqa: E402
+from prioqp_jax.qp.batching import DEFAULT_CHUNK  # noqa: E402
 from prioqp_jax.qp.problems import (  # noqa: E402
     controller_family,
     float32_sensitivity,

@@ -62,7 +62,8 @@ def test_result_is_named_pytree():
     assert sol.z.shape == (2,) and sol.y_ineq.shape == (1,) and sol.y_eq.shape == (0,)
     assert sol.status.dtype == jnp.int32 and sol.iterations.dtype == jnp.int32
     leaves = jax.tree_util.tree_leaves(sol)
-    assert len(leaves) == 6
+    assert len(leaves) == 8
+    assert sol.y_lb.shape == (2,) and sol.y_ub.shape == (2,)
     assert int(sol.status) == QPStatus.SOLVED
     # unconstrained minimizer (-1, 1) satisfies z1 + z2 <= 0.5
     np.testing.assert_allclose(sol.z, [-1.0, 1.0], atol=1e-12)
@@ -79,7 +80,9 @@ def test_nonfinite_input_gives_status_and_finite_z():
     P = jnp.ones(3)
     G = jnp.eye(3)
     f = jax.jit(solve_qp)
-    for bad in [("q", jnp.array([jnp.nan, 0.0, 1.0])), ("h", jnp.array([1.0, jnp.inf, 0.0]))]:
+    # (h = +inf is an absent row, see tests/test_qp_honest.py; -inf and NaN are not data)
+    for bad in [("q", jnp.array([jnp.nan, 0.0, 1.0])), ("h", jnp.array([1.0, -jnp.inf, 0.0])),
+                ("h", jnp.array([1.0, jnp.nan, 0.0]))]:
         q = bad[1] if bad[0] == "q" else jnp.zeros(3)
         h = bad[1] if bad[0] == "h" else jnp.ones(3)
         sol = f(P, q, G, h)
@@ -140,7 +143,7 @@ _OK = dict(P=np.ones(2), q=np.zeros(2), G=np.ones((2, 2)), h=np.ones(2))
         (dict(G=np.ones((2, 3))), "G"),
         (dict(h=np.ones(3)), "h"),
         (dict(P=np.ones(3)), "P"),
-        (dict(P=np.array([1.0, 0.0])), "P"),
+        (dict(P=np.array([[1.0, 0.5], [0.0, 1.0]])), "P"),
         (dict(P=np.array([1.0, -2.0])), "P"),
         (dict(P=np.array([[1.0, 2.0], [2.0, 1.0]])), "P"),
         (dict(A=np.ones((1, 3)), b=np.ones(1)), "A"),

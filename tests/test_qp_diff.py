@@ -117,7 +117,7 @@ def test_vmapped_gradient_in_chunks_does_not_depend_on_the_chunking():
     # active rows the multipliers (and so dG) are not unique, and a chunk of 13 lanes is
     # compiled differently from a padded one of 64: ulp-level differences in z then moved
     # y by 1.5e-5 on one all-pairs problem, which is no leak.
-    from prioqp_jax.qp.chunks import DEFAULT_CHUNK
+    from prioqp_jax.qp.batching import DEFAULT_CHUNK
     from prioqp_jax.qp.problems import controller_family
 
     n = DEFAULT_CHUNK + 13

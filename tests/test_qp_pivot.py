@@ -5,10 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from prioqp_jax import QPStatus, solve_qp
-from prioqp_jax.qp import active_set as _as
 from prioqp_jax.qp import solve_qp_batch
 from prioqp_jax.qp.pivot import principal_pivoting
 from prioqp_jax.qp.problems import compare_to_reference, controller_family, dense_family
+from prioqp_jax.qp.scaling import scale
+from prioqp_jax.qp.stages import LaneData, Settings, Stage, empty_result, fast_stage, qr_stage
 
 EPS = 1e-12
 # jitted once (one problem shape per test): eager calls would re-trace the while loop
@@ -19,8 +20,23 @@ def _dual(batch, k):
     """Scaled dual (H, c) of problem k of a diagonal-P batch, as the solver builds it."""
     P, q, G, h = (jnp.asarray(x[k]) for x in batch[:4])
     m = G.shape[0]
-    sq = _as._scale(jnp.sqrt(P), q, G, h, jnp.zeros((m,), bool))
+    inf = jnp.full(q.shape, jnp.inf)
+    sq = scale(jnp.sqrt(P), q, G, h, jnp.zeros((m,), bool), -inf, inf, True)
     return np.asarray(sq.H), np.asarray(sq.c)
+
+
+def _stage(fn, batch, prev=None, max_iter=None):
+    """A stage of the solver on every problem of a diagonal-P batch (float64 settings)."""
+    P, q, G, h = (jnp.asarray(x) for x in batch[:4])
+    B, n = q.shape
+    m = G.shape[1]
+    inf = jnp.full((B, n), jnp.inf)
+    data = LaneData(P, q, G, h, jnp.zeros((B, 0, n)), jnp.zeros((B, 0)), -inf, inf)
+    cfg = Settings(tol=1e-13, eps=EPS, max_iter=max_iter or 3 * m + 20, box=False,
+                   bound_rows=False)
+    if prev is None:
+        prev = jax.vmap(lambda _: empty_result(n, m, jnp.float64, Stage.FAST))(jnp.arange(B))
+    return jax.jit(jax.vmap(lambda d, p: fn(d, jnp.zeros(n), p, cfg)))(data, prev)
 
 
 def test_basis_solves_the_regularized_lcp_and_tableau_is_the_face_inverse():
@@ -68,24 +84,11 @@ def test_warm_start_from_the_optimal_face_needs_no_rule_pivot():
 def test_pivot_cap_hands_over_to_the_safeguarded_path():
     rng = np.random.default_rng(2)
     batch = dense_family(rng, 30, 6, 12, diagonal=True)
-    d = [jnp.asarray(x) for x in batch[:4]]
-    A = jnp.zeros((30, 0, 6))
-    b = jnp.zeros((30, 0))
-    y0 = jnp.zeros((30, 12))
-    ye = jnp.zeros((30, 0))
-    eps, tol = _as.default_eps(jnp.float64), _as.default_tol(jnp.float64)
-
-    def staged(fallback, max_iter):
-        return jax.vmap(lambda *a: _as.solve_active_set_staged(
-            *a, False, max_iter=max_iter, tol=tol, eps=eps, fallback=fallback))(
-            *d, A, b, y0, ye)
-
-    # a budget of 2 (one rule pivot) leaves most problems to the safeguarded path ...
-    _, redo = staged(False, 2)
-    assert np.asarray(redo).sum() >= 10
-    # ... which solves them; the full budget matches the reference everywhere
-    sol, redo = staged(True, 50)
-    assert not np.asarray(redo).any()
+    # a budget of 2 (one rule pivot) leaves most problems to the later stages ...
+    fast = _stage(fast_stage, batch, max_iter=2)
+    assert np.sum(np.asarray(fast.stage) != Stage.DONE) >= 10
+    # ... which solve them; the full budget matches the reference everywhere
+    sol = jax.vmap(lambda *a: solve_qp(*a, max_iter=50))(*(jnp.asarray(x) for x in batch[:4]))
     assert np.all(np.asarray(sol.status) == QPStatus.SOLVED)
     r = compare_to_reference(batch, sol.z, sol.status, solver="quadprog")
     assert r["disagree"] == 0 and r["agree"] >= 29, r
@@ -164,24 +167,13 @@ def test_float64_faces_the_fast_path_cannot_certify_are_settled_by_the_qr_stage(
     rng = np.random.default_rng(0)
     B = 2048
     batch = controller_family(rng, B, 6, 4, repeat=0)
-    d = [jnp.asarray(x) for x in batch[:4]]
-    m = d[2].shape[1]
-    A, b, ye = jnp.zeros((B, 0, d[1].shape[1])), jnp.zeros((B, 0)), jnp.zeros((B, 0))
-    eps, tol = _as.default_eps(jnp.float64), _as.default_tol(jnp.float64)
-    max_iter = _as.default_max_iter(m, 0)
-
-    def staged(warm, y0, **kw):
-        return jax.jit(jax.vmap(lambda *a: _as.solve_active_set_staged(
-            *a, warm, max_iter=max_iter, tol=tol, eps=eps, fallback=False, **kw)))(
-            *d, A, b, y0, ye)
-
-    fast, stage = staged(False, jnp.zeros((B, m)), defer_qr=True)
-    stage = np.asarray(stage)
-    flagged = np.flatnonzero(stage == _as.NEEDS_QR)
-    assert len(flagged) >= 3 and not np.any(stage == _as.NEEDS_SAFEGUARD), np.bincount(stage)
-    qr, qr_stage = staged(True, fast.y_ineq, face_only=True)
-    assert np.all(np.asarray(qr_stage)[flagged] == _as.DONE)
-    sol = solve_qp_batch(*d)
+    fast = _stage(fast_stage, batch)
+    stage = np.asarray(fast.stage)
+    flagged = np.flatnonzero(stage == Stage.QR)
+    assert len(flagged) >= 3 and not np.any(stage == Stage.SAFEGUARD), np.bincount(stage)
+    qr = _stage(qr_stage, batch, prev=fast)
+    assert np.all(np.asarray(qr.stage)[flagged] == Stage.DONE)
+    sol = solve_qp_batch(*(jnp.asarray(x) for x in batch[:4]))
     assert np.all(np.asarray(sol.status)[flagged] == QPStatus.SOLVED)
     # (the same QR solve; gathered into other lane counts it may round differently)
     np.testing.assert_allclose(np.asarray(sol.z)[flagged], np.asarray(qr.z)[flagged],

@@ -1,9 +1,17 @@
 """Batched, differentiable dense QP solvers (no robotics inside).
 
 Public API:
-    solve_qp: one problem ``min 1/2 z'Pz + q'z  s.t.  Gz <= h, Az = b`` (vmap it for batches).
-    solve_qp_batch: the fast batch-innermost path for many problems of one shape.
-    QPSolution, QPStatus: result pytree and status codes.
+    solve_qp: one problem ``min 1/2 z'Pz + q'z  s.t.  Gz <= h, Az = b, lb <= z <= ub``
+        (vmap it for batches).
+    solve_qp_batch: the same for many problems of one shape, organized for throughput.
+    QPSolution, QPStatus, cold_start: result pytree, status codes, an all-zero warm start.
+
+Layout: :mod:`~prioqp_jax.qp.validate` (argument checks) -> :mod:`~prioqp_jax.qp.driver`
+(the stages over a batch) -> :mod:`~prioqp_jax.qp.stages` (warm faces, principal pivoting
+:mod:`~prioqp_jax.qp.pivot`, QR face solve :mod:`~prioqp_jax.qp.face`, safeguarded path
+:mod:`~prioqp_jax.qp.safeguard`; problems scaled by :mod:`~prioqp_jax.qp.scaling`), proximal
+steps for singular Hessians (in the driver), the statuses' checks
+(:mod:`~prioqp_jax.qp.certificate`), reverse-mode derivatives (:mod:`~prioqp_jax.qp.diff`).
 """
 
 from __future__ import annotations
@@ -14,172 +22,198 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from prioqp_jax.qp import active_set as _as
-from prioqp_jax.qp.batch import _batched_forward, as_dtype, common_float_dtype, solve_qp_batch
-from prioqp_jax.qp.chunks import DEFAULT_CHUNK, with_batch_rule
-from prioqp_jax.qp.diff import differentiable as _differentiable
+from prioqp_jax.qp.batching import DEFAULT_CHUNK, with_batch_rule
+from prioqp_jax.qp.diff import differentiable
+from prioqp_jax.qp.driver import SolveSettings, batched_solve
 from prioqp_jax.qp.solution import QPSolution, QPStatus, cold_start
+from prioqp_jax.qp.stages import LaneData, Settings
+from prioqp_jax.qp.validate import (
+    validate_init,
+    validate_max_iter,
+    validate_problem,
+    validate_tol,
+)
 
-__all__ = ["QPSolution", "QPStatus", "cold_start", "solve_qp", "solve_qp_batch", "validate_qp"]
+__all__ = ["QPSolution", "QPStatus", "cold_start", "default_tol", "solve_qp", "solve_qp_batch"]
 
 _METHODS = ("active_set", "osqp")
 
-
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
-def validate_qp(P, q, G, h, A=None, b=None):
-    """Check shapes (always) and, for concrete arrays, that ``P`` is positive definite.
-
-    Returns the arrays in one floating dtype (JAX or NumPy arrays already of that dtype are
-    returned as they are, anything else as a JAX array), ``A``/``b`` replaced by empty NumPy
-    arrays when absent. Raises ``ValueError`` naming the offending argument.
-    """
-    dtype = common_float_dtype(P, q, G, h, A, b)
-    q = as_dtype(q, dtype)
-    if q.ndim != 1:
-        raise ValueError(f"q must be a vector (n,), got shape {q.shape}")
-    n = q.shape[0]
-    P = as_dtype(P, dtype)
-    if P.shape not in ((n,), (n, n)):
-        raise ValueError(f"P must have shape ({n},) (diagonal) or ({n}, {n}), got {P.shape}")
-    if G is None:  # empty NumPy arrays: no device dispatch
-        G = np.zeros((0, n), dtype)
-        h = np.zeros((0,), dtype) if h is None else h
-    G = as_dtype(G, dtype)
-    if G.ndim != 2 or G.shape[1] != n:
-        raise ValueError(f"G must have shape (m, {n}), got {G.shape}")
-    m = G.shape[0]
-    if h is None:
-        raise ValueError("h is required when G is given")
-    h = as_dtype(h, dtype)
-    if h.shape != (m,):
-        raise ValueError(f"h must have shape ({m},) to match G, got {h.shape}")
-    if (A is None) != (b is None):
-        raise ValueError("A and b must be given together")
-    if A is None:
-        A = np.zeros((0, n), dtype)
-        b = np.zeros((0,), dtype)
-    A = as_dtype(A, dtype)
-    if A.ndim != 2 or A.shape[1] != n:
-        raise ValueError(f"A must have shape (p, {n}), got {A.shape}")
-    b = as_dtype(b, dtype)
-    if b.shape != (A.shape[0],):
-        raise ValueError(f"b must have shape ({A.shape[0]},) to match A, got {b.shape}")
-    if _is_concrete(P):
-        Pn = np.asarray(P)
-        if Pn.ndim == 1:
-            bad = np.isfinite(Pn) & (Pn <= 0)
-            if bad.any():
-                raise ValueError(
-                    f"P (diagonal Hessian) must be positive; entries {np.flatnonzero(bad)[:5]} "
-                    f"are <= 0 (min {Pn[bad].min():.3g})")
-        elif np.all(np.isfinite(Pn)):
-            if not np.allclose(Pn, Pn.T, rtol=1e-6, atol=1e-12 * max(1.0, np.abs(Pn).max())):
-                raise ValueError("P must be symmetric")
-            try:
-                np.linalg.cholesky(Pn.astype(np.float64))
-            except np.linalg.LinAlgError:
-                raise ValueError("P must be positive definite (Cholesky failed)") from None
-    return P, q, G, h, A, b
+# The stages' scaled KKT tolerance (pivoting threshold, refinement target) and proximal
+# regularization of the dual. The float32 tolerance is ~17 unit roundoffs: a scaled
+# violation of tol on a row whose other coefficients are ~l (priority rows) moves z by
+# ~tol / l.
+_STAGE_TOL = {8: 1e-13, 4: 1e-6}
+_EPS = {8: 1e-12, 4: 1e-5}
+# The certificate's default tolerance (kkt_residual, relative, in the caller's units).
+_CERT_TOL = {8: 1e-9, 4: 1e-4}
 
 
-def solve_qp(P, q, G, h, A=None, b=None, *, method: str = "active_set",
-             init: QPSolution | None = None, max_iter: int | None = None,
-             tol: float | None = None) -> QPSolution:
+def _size(dtype) -> int:
+    return 8 if jnp.dtype(dtype).itemsize >= 8 else 4
+
+
+def default_tol(dtype) -> float:
+    """The default ``tol`` of :func:`solve_qp` for ``dtype``: ``SOLVED`` promises every
+    relative KKT violation at most this (1e-9 in float64, 1e-4 in float32)."""
+    return _CERT_TOL[_size(dtype)]
+
+
+def _settings(dtype, m, p, n, has_bounds, dense, tol, max_iter, chunk) -> SolveSettings:
+    k = m + p + (2 * n if has_bounds else 0)
+    tol = default_tol(dtype) if tol is None else validate_tol(tol, dtype)
+    max_iter = 3 * k + 20 if max_iter is None else validate_max_iter(max_iter)
+    size = _size(dtype)
+    stages = Settings(tol=min(_STAGE_TOL[size], tol / 100), eps=_EPS[size], max_iter=max_iter,
+                      box=has_bounds and not dense, bound_rows=has_bounds and dense)
+    return SolveSettings(stages=stages, tol=tol, chunk=int(chunk))
+
+
+def solve_qp(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
+             method: str = "active_set", init: QPSolution | None = None,
+             max_iter: int | None = None, tol: float | None = None) -> QPSolution:
     """Solve one dense convex QP.
 
     .. math::  \\min_z\\ \\tfrac12 z^\\top P z + q^\\top z \\quad
-               \\text{s.t.}\\quad G z \\le h,\\ A z = b
+               \\text{s.t.}\\quad G z \\le h,\\ A z = b,\\ lb \\le z \\le ub
 
     Args:
-        P: ``(n,)`` diagonal of a positive definite diagonal Hessian (fast path), or
-            ``(n, n)`` symmetric positive definite.
+        P: ``(n,)`` diagonal of a diagonal Hessian (fast path; bounds stay bounds), or
+            ``(n, n)`` symmetric; positive semidefinite (a singular ``P`` is solved by
+            proximal outer steps).
         q: ``(n,)`` linear term.
         G: ``(m, n)`` inequality rows (all-zero rows with ``h >= 0`` are harmless padding;
-            linearly dependent rows are fine). May be ``None`` (with ``h=None``).
-        h: ``(m,)`` inequality right-hand side.
+            a row of tiny norm is a constraint like any other; linearly dependent rows are
+            fine). May be ``None`` (with ``h=None``).
+        h: ``(m,)`` inequality right-hand side; ``+inf`` marks an absent row.
         A: optional ``(p, n)`` equality rows. b: optional ``(p,)``.
-        method: ``"active_set"`` (default: exact, warm-startable proximal dual active set)
-            or ``"osqp"`` (jaxopt's OSQP, ADMM; moderate accuracy, for comparison).
-        init: a previous :class:`QPSolution` of a problem of the same shape (warm start from
-            its multipliers; in a closed loop the active set rarely changes, so this usually
-            finishes in one or two iterations).
-        max_iter: iteration cap (static). Default ``3 (m + p) + 20`` (active set), 4000 (osqp).
-        tol: KKT tolerance on the scaled problem (rows of unit norm, data of order 1).
-            Default 1e-13 (float64) / 1e-6 (float32) for the active set, 1e-6 / 1e-4 for osqp.
+        lb, ub: optional ``(n,)`` bounds (``-inf`` / ``+inf``: none). With a diagonal
+            ``P`` a variable at its bound leaves the reduced problem (no dual rows); with a
+            dense ``P`` bounds enter as rows.
+        method: ``"active_set"`` (default: exact, warm-startable dual active set) or
+            ``"osqp"`` (jaxopt's OSQP, ADMM; moderate accuracy, for comparison).
+        init: a previous :class:`QPSolution` of a problem of the same shape: its face (the
+            rows and bounds with positive multipliers) is solved first, by one
+            factorization and a certificate; in a closed loop the face rarely changes.
+        max_iter: iteration cap (static). Default ``3 k + 20`` with ``k = m + p`` (``+ 2n``
+            with bounds), 4000 for osqp.
+        tol: what ``SOLVED`` promises: ``kkt_residual <= tol`` (every row, bound and KKT
+            condition relative to its own scale, in the caller's units). Default
+            :func:`default_tol` (1e-9 float64, 1e-4 float32); at most 0.1.
 
     Returns:
-        :class:`QPSolution` with ``z (n,)``, ``y_ineq (m,) >= 0``, ``y_eq (p,)``, ``status``,
-        ``iterations``, ``kkt_residual``. Never NaN: non-finite data gives status
-        ``NONFINITE_INPUT`` and ``z = 0``; hitting the cap gives ``MAX_ITER`` and the last
-        iterate; an infeasible problem gives ``PRIMAL_INFEASIBLE``; a converged but
-        ill-conditioned one (huge multipliers) ``INACCURATE``. See ``QPStatus.message``.
+        :class:`QPSolution` with ``z (n,)``, ``y_ineq (m,) >= 0``, ``y_eq (p,)``,
+        ``y_lb, y_ub (n,) >= 0``, ``status``, ``iterations``, ``kkt_residual``. Never NaN:
+        non-finite data gives ``NONFINITE_INPUT`` and ``z = 0``; an indefinite ``P`` inside
+        jit ``NOT_CONVEX``; an infeasible problem ``PRIMAL_INFEASIBLE`` with a Farkas
+        certificate in the multipliers; an objective unbounded below ``DUAL_INFEASIBLE``
+        with the direction in ``z``; the cap ``MAX_ITER`` and the last iterate; a point
+        that fails the certificate ``INACCURATE``. See ``QPStatus.message``.
+
+    Derivatives: reverse mode w.r.t. ``P, q, G, h, A, b, lb, ub`` by implicit
+    differentiation of the KKT conditions on the active set (:mod:`prioqp_jax.qp.diff`),
+    not by unrolling; at a weakly active constraint they are one of the one-sided
+    derivatives. A problem whose status is not ``SOLVED`` has no derivative: its
+    cotangents are zero (so a batch's failed lanes do not poison the others' gradients).
+    The warm start gets no gradient.
 
     Raises:
-        ValueError: wrong shapes (always, before tracing), a non-positive diagonal or a
-            non-positive-definite dense ``P`` (concrete inputs only), unknown ``method``.
+        ValueError: wrong shapes (always, before tracing), an asymmetric or indefinite
+            ``P`` (concrete inputs only), an unknown ``method``, ``tol`` or ``max_iter``
+            out of range, an ``init`` of another shape.
 
     Works under ``jit`` and ``vmap`` and in float32/float64 (dtype follows the inputs).
-    Reverse-mode derivatives w.r.t. ``P, q, G, h, A, b`` come from implicit
-    differentiation of the KKT conditions (:mod:`prioqp_jax.qp.diff`), not from unrolling.
     """
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
-    P, q, G, h, A, b = validate_qp(P, q, G, h, A, b)
-    dtype = q.dtype
-    m, p = G.shape[0], A.shape[0]
-    warm = init is not None
-    if warm:
-        y0_ineq = as_dtype(init.y_ineq, dtype)
-        y0_eq = as_dtype(init.y_eq, dtype)
-        if y0_ineq.shape != (m,) or y0_eq.shape != (p,):
-            raise ValueError(
-                f"init must come from a problem with m={m}, p={p}; got y_ineq "
-                f"{y0_ineq.shape}, y_eq {y0_eq.shape}")
-        y0_ineq = jax.lax.stop_gradient(y0_ineq)
-        y0_eq = jax.lax.stop_gradient(y0_eq)
-    else:  # zeros made inside the compiled program (no eager dispatch)
-        y0_ineq = y0_eq = None
-
-    if method == "active_set":
-        tol = _as.default_tol(dtype) if tol is None else float(tol)
-        max_iter = _as.default_max_iter(m, p) if max_iter is None else int(max_iter)
-    else:
-        is64 = jnp.dtype(dtype).itemsize >= 8
-        tol = (1e-6 if is64 else 1e-4) if tol is None else float(tol)
-        max_iter = 4000 if max_iter is None else int(max_iter)
-    return _solve(P, q, G, h, A, b, y0_ineq, y0_eq, method=method, warm=warm,
-                  max_iter=max_iter, tol=tol)
+    pb = validate_problem(P, q, G, h, A, b, lb, ub)
+    dtype = pb.q.dtype
+    n, m, p = pb.q.shape[0], pb.G.shape[0], pb.A.shape[0]
+    init_arrays = None if init is None else validate_init(init, pb, dtype, batched=False)
+    if method == "osqp":
+        tol_o = (1e-6 if _size(dtype) == 8 else 1e-4) if tol is None else validate_tol(tol, dtype)
+        it_o = 4000 if max_iter is None else validate_max_iter(max_iter)
+        return _solve_osqp(*pb[:8], tol=tol_o, max_iter=it_o, bounds=pb.has_bounds)
+    s = _settings(dtype, m, p, n, pb.has_bounds, pb.P.ndim == 2, tol, max_iter, DEFAULT_CHUNK)
+    return _solve_one(*pb[:8], init_arrays, settings=s)
 
 
-@partial(jax.jit, static_argnames=("method", "warm", "max_iter", "tol"))
-def _solve(P, q, G, h, A, b, y0_ineq, y0_eq, *, method, warm, max_iter, tol):
+def solve_qp_batch(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
+                   init: QPSolution | None = None, max_iter: int | None = None,
+                   tol: float | None = None, chunk: int = DEFAULT_CHUNK) -> QPSolution:
+    """Solve ``B`` problems of one shape (every argument of :func:`solve_qp` with a leading
+    batch axis ``B``: ``P (B, n)`` or ``(B, n, n)``, ``q (B, n)``, ``G (B, m, n)``, ...).
+
+    Same problem, statuses and gradients as ``jax.vmap(solve_qp)``, organized for
+    throughput on a CPU (:mod:`prioqp_jax.qp.driver`): the fast path in chunks of ``chunk``
+    problems, the rare stages on gathered buffers.
+
+    Args:
+        init: batched :class:`QPSolution` to warm start from.
+        chunk: problems per chunk of the fast path (static).
+        Others: as :func:`solve_qp`.
+
+    Returns:
+        :class:`QPSolution` with a leading batch axis on every field. Works under ``jit``
+        (the program depends on ``B``, not on the data).
+
+    Raises:
+        ValueError: inconsistent shapes, an empty batch, (concrete inputs) an asymmetric or
+            indefinite Hessian, bad options; before anything is traced.
+    """
+    pb = validate_problem(P, q, G, h, A, b, lb, ub, batched=True)
+    dtype = pb.q.dtype
+    B, n = pb.q.shape
+    m, p = pb.G.shape[1], pb.A.shape[1]
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or int(chunk) < 1:
+        raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    init_arrays = None if init is None else validate_init(init, pb, dtype, batched=True)
+    s = _settings(dtype, m, p, n, pb.has_bounds, pb.P.ndim == 3, tol, max_iter,
+                  min(int(chunk), B))
+    return _solve_batch(*pb[:8], init_arrays, settings=s)
+
+
+def _forward(P, q, G, h, A, b, lb, ub, init, *, settings: SolveSettings):
+    """The batched forward on arrays with a leading batch axis."""
+    sol0 = None if init is None else QPSolution(
+        z=init["z"], y_ineq=init["y_ineq"], y_eq=init["y_eq"], y_lb=init["y_lb"],
+        y_ub=init["y_ub"], status=None, iterations=None, kkt_residual=None)
+    return batched_solve(LaneData(P, q, G, h, A, b, lb, ub), sol0, settings)
+
+
+@partial(jax.jit, static_argnames=("settings",))
+def _solve_batch(P, q, G, h, A, b, lb, ub, init, *, settings: SolveSettings):
+    eps = settings.stages.eps
+    bounds = settings.stages.box or settings.stages.bound_rows
+    return differentiable(partial(_forward, settings=settings), eps=eps, batched=True,
+                          bounds=bounds)(P, q, G, h, A, b, lb, ub, init)
+
+
+@partial(jax.jit, static_argnames=("settings",))
+def _solve_one(P, q, G, h, A, b, lb, ub, init, *, settings: SolveSettings):
     # jitted so that eager calls run as one compiled program (inlined under an outer jit).
-    if not warm:
-        y0_ineq = jnp.zeros(h.shape, q.dtype)
-        y0_eq = jnp.zeros(b.shape, q.dtype)
-    eps = _as.default_eps(q.dtype)
-    if method == "active_set":
-        def single(P, q, G, h, A, b, yi, ye):
-            return _as.solve_active_set(P, q, G, h, A, b, yi, ye, warm,
-                                        max_iter=max_iter, tol=tol, eps=eps)
+    def single(*args):
+        batch = jax.tree_util.tree_map(lambda x: x[None], args)
+        return jax.tree_util.tree_map(lambda x: x[0], batched(*batch))
 
-        # Under vmap: the fast path on every lane, in chunks as in solve_qp_batch (one
-        # chunk for a whole 4,096-team closed loop made every lane wait for the slowest QP
-        # at each step: 13k -> 19k team-steps/s), then the safeguarded path on the lanes it
-        # could not certify only (gathered), instead of on the whole batch.
-        forward = with_batch_rule(single, partial(
-            _batched_forward, warm=warm, max_iter=max_iter, tol=tol, eps=eps,
-            chunk=DEFAULT_CHUNK))
+    def batched(P, q, G, h, A, b, lb, ub, init):
+        return _forward(P, q, G, h, A, b, lb, ub, init, settings=settings)
 
-        fn = _differentiable(forward, eps=eps, act_tol=0.0)
-    else:
-        from prioqp_jax.qp.osqp import solve_osqp
+    # Under vmap the batch rule runs the batched driver on the whole batch instead of one
+    # problem at a time.
+    forward = with_batch_rule(single, batched)
+    bounds = settings.stages.box or settings.stages.bound_rows
+    return differentiable(forward, eps=settings.stages.eps, bounds=bounds)(
+        P, q, G, h, A, b, lb, ub, init)
 
-        def forward(P, q, G, h, A, b, yi, ye):
-            return solve_osqp(P, q, G, h, A, b, yi, ye, warm, max_iter=max_iter, tol=tol)
 
-        fn = _differentiable(forward, eps=eps, act_tol=float(np.sqrt(tol)))
-    return fn(P, q, G, h, A, b, y0_ineq, y0_eq)
+@partial(jax.jit, static_argnames=("tol", "max_iter", "bounds"))
+def _solve_osqp(P, q, G, h, A, b, lb, ub, *, tol, max_iter, bounds):
+    from prioqp_jax.qp.osqp import solve_osqp
+
+    def forward(P, q, G, h, A, b, lb, ub, init):
+        del init
+        return solve_osqp(P, q, G, h, A, b, lb, ub, max_iter=max_iter, tol=tol)
+
+    return differentiable(forward, eps=1e-12 if _size(q.dtype) == 8 else 1e-5,
+                          act_tol=float(np.sqrt(tol)), bounds=bounds)(
+        P, q, G, h, A, b, lb, ub, None)

@@ -1,43 +1,57 @@
-"""Principal pivoting on the regularized dual: the fast path of the active-set solver.
+"""Principal pivoting on the regularized dual, with bounds as bounds: the fast path.
 
-The scaled dual of :mod:`prioqp_jax.qp.active_set` is the bound-constrained QP
-``min_w 1/2 w'Hw + c'w`` (``w_i >= 0`` for inequality rows, free for equalities), i.e. the
-linear complementarity problem (LCP)
+The scaled problem (:mod:`prioqp_jax.qp.scaling`) is ``min 1/2 |z~|^2 + q~'z~`` s.t.
+``C~ z~ <= d~`` (equality rows: ``=``) and ``lo <= z~ <= hi``. Its dual, with every bound
+written as a row ``+-e_j``, is the linear complementarity problem (LCP)
 
-    s = M w + c,    w >= 0,  s >= 0,  w's = 0,        M = H + eps I   (positive definite).
+    s = M w + c,   w >= 0,  s >= 0,  w's = 0,      M = H + eps I   (positive definite),
 
-A *principal pivot* on index ``k`` exchanges the roles of ``w_k`` and ``s_k`` in the linear
-system ``s = M w + c`` (Gauss-Jordan on the diagonal entry ``M_kk``). After pivoting on a set
-``a`` the system reads ``[w_a; s_b] = T [s_a; w_b] + v``: the *basic* variables equal ``v``
-when the others are zero, so the basis ``a`` solves the LCP when ``v >= 0``. Each iteration
-pivots on the most negative entry of ``v`` (a multiplier that must leave the face or a
-violated constraint that must enter it); after ``k`` such pivots it switches to the least
-index with a negative entry (Murty's rule, finite for P-matrices), because in floating point
-the first rule can cycle on degenerate problems. For positive definite ``M`` every
-principal pivot is well defined (``T_kk >= min(eps, 1/|M|) > 0``), and the iteration is an
-active-set method whose steps are rank-one updates of the ``k x k`` tableau ``T``:
+over the rows' and the bounds' multipliers (equality multipliers free).
+
+A *principal pivot* on index ``k`` exchanges the roles of ``w_k`` and ``s_k`` in
+``s = M w + c`` (Gauss-Jordan on the diagonal entry). After pivoting on a set ``a`` the
+system reads ``[w_a; s_b] = T [s_a; w_b] + v``: the basic variables equal ``v`` when the
+others are zero, so the basis solves the LCP when ``v >= 0``. Each iteration pivots on the
+most negative value (a multiplier that must leave or a violated constraint that must enter);
+after as many such pivots as there are indices it switches to the least index with a
+negative value (Murty's rule, finite for P-matrices), because in floating point the first
+rule can cycle on degenerate problems. A pivot on a row is a rank-one update of the
+``k x k`` tableau ``T``:
 
     T' = T~ - u rho',   u = T[:, k] + e_k,   rho_j = T_kj / T_kk (j != k),  rho_k = -1 / T_kk,
 
-with ``T~`` equal to ``T`` whose column ``k`` is replaced by ``-e_k``. ``T`` is a principal
-pivot transform of a symmetric matrix, so its row ``k`` is its column ``k`` up to signs
-(``T_kj = T_jk`` when ``j`` and ``k`` are on the same side of the basis, ``-T_jk`` otherwise):
-one column extraction per step. Compared with re-factorizing the face matrix at every
-active-set change (what :func:`prioqp_jax.qp.active_set.dual_active_set` does), a step is
-``O(k^2)`` elementwise work with no sequential dependency, which is what makes the method
-fast under ``vmap`` on a CPU.
+with ``T~`` equal to ``T`` whose column ``k`` is replaced by ``-e_k`` (``T`` is a principal
+pivot transform of a symmetric matrix, so its row ``k`` is its column ``k`` up to signs).
 
-The block ``T_aa = (H_aa + eps I)^{-1}`` of the final tableau is the regularized inverse of
-the face matrix, used by :func:`tableau_polish` to remove the regularization error.
+Bounds. The tableau holds the rows only. A bound ``z~_j <= hi_j`` is the row ``e_j`` with
+dual coupling ``c_j = C~[:, j]`` to the rows and diagonal ``pi0 = 1 + eps``; bounds of
+different variables are orthogonal, so pivoting one never changes another's coupling. A
+pivot on it *fixes* the variable (``z~_j`` leaves the reduced problem): the rows' block
+becomes the Schur complement ``M - c_j c_j' / pi0``, which in the current tableau's
+coordinates is one rank-one update with
 
-Warm start: the indices of a previous active set (and every equality row) are pivoted into
-the basis first, whatever the sign of ``v``; the usual rule then repairs any mistake. When
-the previous active set is still optimal, no further pivot is needed.
+    r = (c_j on a)' T + (c_j off a),   u = -r on a, +r off a,
+    piv = pi0 - r_a' c_ja,             T' = T - u r' / piv,   v' = v - s u rho0 / piv,
 
-The kernel is single-instance (``H (k, k)``); batch it with ``jax.vmap``. Lanes that do not
-finish (cycling is possible in floating point, iteration cap) or meet a pivot that roundoff
-made non-positive report ``done = False``; the caller then falls back to the safeguarded
-method.
+where ``rho0 = s (beta - zhat_j)`` is the bound's slack, ``s = +1`` for an upper bound and
+``-1`` for a lower one, ``beta`` the bound and ``zhat = -(q~ + C~'w)`` the unconstrained
+value of ``z~`` at the current row multipliers ``w``. Freeing the variable again (its
+multiplier ``s (zhat_j - beta) / pi0`` went negative) is the same update with ``-pi0`` in
+place of ``pi0``. Bound values are read from ``zhat`` (an ``n x k`` product per pivot), never
+stored in the tableau: a problem with ``k`` rows and ``n`` bounded variables pivots on a
+``k x k`` tableau instead of a ``(k + 2n) x (k + 2n)`` one.
+
+The block ``T_aa`` of the final tableau is the regularized inverse of the face matrix (the
+Gram matrix of the active rows over the free variables, plus ``eps I``), used by
+:func:`tableau_polish` to remove the regularization error.
+
+Warm start: the previous face's bounds are fixed by building the reduced matrix directly,
+and its rows (with every equality row) are pivoted into the basis first, whatever their
+sign; the usual rule then repairs any mistake.
+
+The kernel is single-instance; batch it with ``jax.vmap``. Lanes that do not finish
+(cycling is possible in floating point, iteration cap) or meet a pivot that roundoff made
+the wrong sign report ``done = False``; the caller then falls back to another stage.
 """
 
 from __future__ import annotations
@@ -48,16 +62,18 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["PivotResult", "principal_pivoting", "scaled_kkt_error", "tableau_polish"]
+__all__ = ["PivotResult", "bound_values", "principal_pivoting", "reduced_dual",
+           "scaled_kkt_error", "tableau_polish"]
 
 
 class PivotResult(NamedTuple):
-    """Outcome of :func:`principal_pivoting` for one problem with ``k`` dual variables.
+    """Outcome of :func:`principal_pivoting` for one problem with ``k`` rows, ``n`` variables.
 
     Attributes:
-        w: ``(k,)`` dual solution of the regularized LCP (inequality part ``>= 0``).
-        basis: ``(k,)`` bool, the final basis ``a`` (the face of free multipliers).
-        T: ``(k, k)`` final tableau; ``T[a][:, a] = (H_aa + eps I)^{-1}``.
+        w: ``(k,)`` row multipliers of the regularized LCP (inequality part ``>= 0``).
+        basis: ``(k,)`` bool, the rows in the final basis (the face).
+        fix_hi, fix_lo: ``(n,)`` bool, variables fixed at their upper / lower bound.
+        T: ``(k, k)`` final tableau; ``T[a][:, a]`` is the regularized face inverse.
         iterations: ``int32`` pivots chosen by the rule (active-set changes; the pivots
             that factor a warm-start face are not counted).
         done: bool, a complementary basis was found with healthy pivots.
@@ -65,6 +81,8 @@ class PivotResult(NamedTuple):
 
     w: jax.Array
     basis: jax.Array
+    fix_hi: jax.Array
+    fix_lo: jax.Array
     T: jax.Array
     iterations: jax.Array
     done: jax.Array
@@ -74,109 +92,182 @@ class _State(NamedTuple):
     T: jax.Array
     v: jax.Array
     basis: jax.Array
+    fix_hi: jax.Array
+    fix_lo: jax.Array
     tried: jax.Array  # forced (warm-start / equality) pivots already made
     it: jax.Array  # pivots chosen by the rule (active-set changes)
     broken: jax.Array
     # the next pivot, chosen once per step (the loop condition and the body both need it)
-    kk: jax.Array  # its index
+    kk: jax.Array  # its index: a row (< k), an upper bound (k + j) or a lower one (k + n + j)
     act: jax.Array  # some pivot is due
     by_force: jax.Array  # it is a forced (warm-start / equality) pivot
 
 
-def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots) -> PivotResult:
+def reduced_dual(H, c, C, qt, lo, hi, fix_hi, fix_lo, eps):
+    """The rows' regularized dual ``(M_F (k, k), c_F (k,))`` with the variables in
+    ``fix_hi | fix_lo`` fixed at their bound, built directly (a warm start's bounds).
+
+    ``M_F = M - sum_j c_j c_j' / pi0`` and ``c_F = c - sum_j c_j (q~_j + beta_j) / pi0`` over
+    the fixed ``j`` (``c_j = C~[:, j]``, ``pi0 = 1 + eps``): what pivoting on those bounds
+    one by one gives.
+    """
+    k = H.shape[0]
+    fixed = fix_hi | fix_lo
+    pi0 = 1.0 + eps
+    beta = jnp.where(fix_hi, hi, jnp.where(fix_lo, lo, 0.0))
+    wt = jnp.where(fixed, 1.0 / pi0, 0.0)
+    Cw = C * wt[None, :]
+    M = H - Cw @ C.T + eps * jnp.eye(k, dtype=H.dtype)
+    return M, c - Cw @ (qt + beta)
+
+
+def bound_values(C, qt, lo, hi, w, fix_hi, fix_lo, pi0):
+    """The pivoting rule's values of the bounds at row multipliers ``w``: ``(hi_val,
+    lo_val)``, each ``(n,)``: the bound's slack for a free variable, its multiplier
+    ``s (zhat_j - beta) / pi0`` for a fixed one (``+inf`` for an absent bound)."""
+    zhat = -(qt + C.T @ w)
+    z = jnp.where(fix_hi, hi, jnp.where(fix_lo, lo, zhat))
+    hi_val = jnp.where(fix_hi, (zhat - hi) / pi0, hi - z)
+    lo_val = jnp.where(fix_lo, (lo - zhat) / pi0, z - lo)
+    return jnp.where(jnp.isnan(hi_val), jnp.inf, hi_val), jnp.where(jnp.isnan(lo_val),
+                                                                     jnp.inf, lo_val)
+
+
+def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots, box=None,
+                       fix0=None) -> PivotResult:
     """Solve the regularized dual LCP by principal pivoting (see module docstring).
 
     Args:
-        H: ``(k, k)`` symmetric PSD dual Hessian (unit diagonal for nonzero rows).
-        c: ``(k,)`` dual linear term.
+        H: ``(k, k)`` symmetric PSD dual Hessian of the rows (unit diagonal for nonzero
+            rows). c: ``(k,)`` dual linear term.
         is_eq: ``(k,)`` bool, free multipliers (equality rows).
-        W0: ``(k,)`` bool, warm-start face (pivoted in first).
+        W0: ``(k,)`` bool, warm-start rows (pivoted in first).
         eps: proximal regularization, ``M = H + eps I``. tol: a basic variable below
             ``-tol`` is infeasible. max_pivots: static cap on rule pivots (forced pivots
             come on top, at most ``k``).
+        box: ``None`` (no bounds), or ``(C (k, n), q~ (n,), lo (n,), hi (n,))`` of the
+            scaled problem (static presence; ``+-inf`` entries are absent bounds).
+        fix0: with ``box``, ``(fix_hi, fix_lo)`` bool ``(n,)`` warm-start bounds.
     """
     k = H.shape[0]
     dtype = c.dtype
     iota = jnp.arange(k)
-    T0 = H + eps * jnp.eye(k, dtype=dtype)
     forced = is_eq | W0
     tiny = 0.1 * eps
+    pi0 = 1.0 + eps
+    if box is None:
+        n = 0
+        T0, v0 = H + eps * jnp.eye(k, dtype=dtype), c
+        fh0 = fl0 = jnp.zeros((0,), bool)
+    else:
+        C, qt, lo, hi = box
+        n = C.shape[1]
+        fh0, fl0 = fix0 if fix0 is not None else (jnp.zeros((n,), bool),) * 2
+        T0, v0 = reduced_dual(H, c, C, qt, lo, hi, fh0, fl0, eps)
+    K = k + 2 * n
+    kiota = jnp.arange(K)
 
-    def select(v, basis, tried, it):
+    def first(mask, size):  # least index where mask holds, size if none
+        # (plain min reductions: XLA's argmin/argmax cost several times as much under vmap)
+        return jnp.min(jnp.where(mask, kiota[:size], size), initial=size)
+
+    def select(v, basis, fix_hi, fix_lo, tried, it):
         """``(kk, act, by_force)`` of the next pivot."""
-        # Every choice is a least index found by plain min reductions: XLA's argmin/argmax
-        # (variadic value-index reductions) cost several times as much under vmap.
-        def first(mask):  # least index where mask holds, k if none
-            return jnp.min(jnp.where(mask, iota, k))
-
-        i_rem = first(forced & ~tried)
+        i_rem = first(forced & ~tried, k)
         any_rem = i_rem < k
         # A basic free multiplier never leaves the basis; its value has no sign constraint.
         cand = jnp.where(is_eq & basis, jnp.inf, v)
-        i_inf = first(cand < -tol)
-        # Most negative first (few pivots); after k rule pivots, Murty's least-index rule,
+        if n:
+            w = jnp.where(basis, v, 0.0)
+            hv, lv = bound_values(C, qt, lo, hi, w, fix_hi, fix_lo, pi0)
+            cand = jnp.concatenate([cand, hv, lv])
+        i_inf = first(cand < -tol, K)
+        # Most negative first (few pivots); after K rule pivots, Murty's least-index rule,
         # which cannot cycle on a P-matrix (rounding can make the first rule cycle). (The
         # clamp keeps the index in range when v holds a NaN; such a lane ends not done.)
-        i_min = jnp.minimum(first(cand == jnp.min(cand)), k - 1)
-        kn = jnp.where(it < k, i_min, i_inf)
+        i_min = jnp.minimum(first(cand == jnp.min(cand, initial=jnp.inf), K), K - 1)
+        kn = jnp.where(it < K, i_min, i_inf)
         kk = jnp.where(any_rem, i_rem, kn)
-        return kk, any_rem | (i_inf < k), any_rem
+        return kk, any_rem | (i_inf < K), any_rem
 
     def cond(st: _State):
         # At most max_pivots rule pivots and k forced ones (each index once: ``tried``).
         return st.act & ~st.broken & (st.by_force | (st.it < max_pivots))
 
     def body(st: _State) -> _State:
-        # dynamic indexing (a gather under vmap) rather than one-hot contractions: XLA
-        # gathers one column in a fraction of the time it takes to reduce the whole tableau
-        col = st.T[:, st.kk]
-        T, v, basis, tried, it, broken = _pivot_step(st, col, col[st.kk], st.v[st.kk],
-                                                     st.basis[st.kk], forced, tiny)
-        return _State(T, v, basis, tried, it, broken, *select(v, basis, tried, it))
+        kg = jnp.clip(st.kk, 0, max(k - 1, 0))
+        eb = iota == kg
+        e = eb.astype(dtype)
+        if k:
+            # dynamic indexing (a gather under vmap) rather than one-hot contractions: XLA
+            # gathers one column in a fraction of the time it takes to reduce the tableau
+            col = st.T[:, kg]
+            piv = col[kg]
+            vk = st.v[kg]
+            in_k = st.basis[kg]
+            sgn = jnp.where(st.basis == in_k, 1.0, -1.0).astype(dtype)
+            ok = jnp.isfinite(piv) & (piv > tiny)
+            ip = 1.0 / jnp.where(ok, piv, 1.0)
+            u = col + e
+            rho = jnp.where(eb, -ip, sgn * col * ip)
+            v = jnp.where(eb, -vk * ip, st.v - col * (vk * ip))
+        else:  # bounds only: every pivot is a bound's
+            u = rho = v = st.v
+            ok = jnp.ones((), bool)
+        basis, fix_hi, fix_lo = st.basis ^ eb, st.fix_hi, st.fix_lo
+        replace = eb[None, :]
+        if n:
+            bound = st.kk >= k
+            j = jnp.clip((st.kk - k) % n, 0, n - 1)
+            upper = st.kk < k + n
+            s = jnp.where(upper, 1.0, -1.0).astype(dtype)
+            cj = C[:, j]
+            a = st.basis
+            r = jnp.where(a, cj, 0.0) @ st.T + jnp.where(a, 0.0, cj)
+            ub_ = jnp.where(a, -r, r)
+            fixing = jnp.where(upper, ~st.fix_hi[j], ~st.fix_lo[j])
+            bpiv = jnp.where(fixing, pi0, -pi0) - jnp.sum(jnp.where(a, r * cj, 0.0))
+            bok = jnp.isfinite(bpiv) & jnp.where(fixing, bpiv > tiny, bpiv < -tiny)
+            ibp = 1.0 / jnp.where(bok, bpiv, 1.0)
+            w = jnp.where(a, st.v, 0.0)
+            zhat_j = -(qt[j] + cj @ w)
+            beta = jnp.where(upper, hi[j], lo[j])
+            rho0 = s * (beta - zhat_j)
+            u = jnp.where(bound, ub_, u)
+            rho = jnp.where(bound, r * ibp, rho)
+            v = jnp.where(bound, st.v - s * ub_ * (rho0 * ibp), v)
+            ok = jnp.where(bound, bok, ok)
+            basis = jnp.where(bound, st.basis, basis)
+            replace = replace & ~bound
+            ej = jnp.arange(n) == j
+            fix_hi = jnp.where(bound & upper, st.fix_hi ^ ej, st.fix_hi)
+            fix_lo = jnp.where(bound & ~upper, st.fix_lo ^ ej, st.fix_lo)
+        T = jnp.where(replace, -e[:, None], st.T) - u[:, None] * rho[None, :]
+        it = st.it + (~st.by_force).astype(jnp.int32)
+        tried = st.tried | (eb & forced & (st.kk < k))
+        return _State(T, v, basis, fix_hi, fix_lo, tried, it, ~ok,
+                      *select(v, basis, fix_hi, fix_lo, tried, it))
 
     basis0 = jnp.zeros((k,), bool)
     it0 = jnp.zeros((), jnp.int32)
-    st0 = _State(T0, c, basis0, basis0, it0, jnp.zeros((), bool),
-                 *select(c, basis0, basis0, it0))
-    return _pivot_result(lax.while_loop(cond, body, st0), is_eq)
-
-
-def _pivot_step(st: _State, col, piv, vk, in_k, forced, tiny):
-    """The principal pivot on ``st.kk`` as a rank-one update (module docstring), given the
-    pivot's tableau column ``col (k,)``, value ``piv``, ``vk = v[kk]`` and side ``in_k``
-    (``kk`` in the basis). Returns ``(T, v, basis, tried, it, broken)`` of the next state;
-    ``broken`` flags a pivot that roundoff made non-positive (or non-finite)."""
-    k = col.shape[0]
-    dtype = col.dtype
-    eb = jnp.arange(k) == st.kk
-    e = eb.astype(dtype)
-    sgn = jnp.where(st.basis == in_k, 1.0, -1.0).astype(dtype)
-    ok = jnp.isfinite(piv) & (piv > tiny)
-    ip = 1.0 / jnp.where(ok, piv, 1.0)
-    u = col + e
-    rho = jnp.where(eb, -ip, sgn * col * ip)
-    T = jnp.where(eb[None, :], -e[:, None], st.T) - u[:, None] * rho[None, :]
-    v = jnp.where(eb, -vk * ip, st.v - col * (vk * ip))
-    it = st.it + (~st.by_force).astype(jnp.int32)
-    return T, v, st.basis ^ eb, st.tried | (eb & forced), it, ~ok
-
-
-def _pivot_result(st: _State, is_eq) -> PivotResult:
-    """The :class:`PivotResult` of the loop's final state."""
+    st0 = _State(T0, v0, basis0, fh0, fl0, basis0, it0, jnp.zeros((), bool),
+                 *select(v0, basis0, fh0, fl0, basis0, it0))
+    st = lax.while_loop(cond, body, st0)
     done = ~st.act & ~st.broken & jnp.all(jnp.isfinite(st.v))
     w = jnp.where(st.basis, st.v, 0.0)
     w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
-    return PivotResult(w=w, basis=st.basis, T=st.T, iterations=st.it, done=done)
+    return PivotResult(w=w, basis=st.basis, fix_hi=st.fix_hi, fix_lo=st.fix_lo, T=st.T,
+                       iterations=st.it, done=done)
 
 
 def scaled_kkt_error(s, w, is_eq):
     """``max(primal infeasibility, |s_i| on positive multipliers, negative multipliers)``
-    in scaled units.
+    of the rows, in scaled units.
 
     Args:
         s: ``(k,)`` slacks ``d~ - C~ z~``. w: ``(k,)`` multipliers. is_eq: ``(k,)`` bool
             (equality rows: ``|s_i|`` counts as infeasibility, ``w_i`` is free).
-            Stationarity is not measured: every caller builds ``z~ = -(q~ + C~'w)``.
+            Stationarity is not measured: every caller builds ``z~`` from ``w``.
     """
     err = jnp.max(jnp.where(is_eq, jnp.abs(s), jnp.maximum(-s, 0.0)), initial=0.0)
     err = jnp.maximum(err, jnp.max(jnp.where(~is_eq & (w > 0), jnp.abs(s), 0.0),
@@ -184,43 +275,78 @@ def scaled_kkt_error(s, w, is_eq):
     return jnp.maximum(err, jnp.max(jnp.where(is_eq, 0.0, -w), initial=0.0))
 
 
-def tableau_polish(C, qt, dt, is_eq, pr: PivotResult, steps: int = 1):
+class FacePoint(NamedTuple):
+    """A point of the scaled problem with its multipliers (what a stage hands on).
+
+    Attributes:
+        zt: ``(n,)`` scaled primal point.
+        w: ``(k,)`` row multipliers (inequality part ``>= 0``).
+        mu_hi, mu_lo: ``(n,)`` bound multipliers (``>= 0``; 0 without bounds).
+        err: scaled KKT error (:func:`box_kkt_error`).
+    """
+
+    zt: jax.Array
+    w: jax.Array
+    mu_hi: jax.Array
+    mu_lo: jax.Array
+    err: jax.Array
+
+
+def box_point(C, d, qt, lo, hi, is_eq, w, fix_hi, fix_lo) -> FacePoint:
+    """The point of row multipliers ``w`` with the variables in ``fix_hi | fix_lo`` at their
+    bounds, its bound multipliers and its scaled KKT error (rows as
+    :func:`scaled_kkt_error`; free variables' bound violations; negative bound multipliers).
+    """
+    zhat = -(qt + C.T @ w)
+    zt = jnp.where(fix_hi, hi, jnp.where(fix_lo, lo, zhat))
+    mu_hi = jnp.where(fix_hi, zhat - hi, 0.0)
+    mu_lo = jnp.where(fix_lo, lo - zhat, 0.0)
+    err = scaled_kkt_error(d - C @ zt, w, is_eq)
+    free = ~(fix_hi | fix_lo)
+    viol = jnp.where(free, jnp.maximum(jnp.maximum(zt - hi, lo - zt), 0.0), 0.0)
+    err = jnp.maximum(err, jnp.max(viol, initial=0.0))
+    err = jnp.maximum(err, jnp.max(jnp.maximum(-mu_hi, -mu_lo), initial=0.0))
+    return FacePoint(zt, w, jnp.maximum(mu_hi, 0.0), jnp.maximum(mu_lo, 0.0), err)
+
+
+def _better(new: FacePoint, old: FacePoint) -> FacePoint:
+    """The point with the smaller scaled KKT error."""
+    take = new.err < old.err
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(take, a, b), new, old)
+
+
+def tableau_polish(C, qt, dt, is_eq, pr: PivotResult, steps: int = 1, box=None) -> FacePoint:
     """Primal refinement on the final face with the tableau's regularized face inverse.
 
-    With ``a`` the basis and ``R = T_aa = (H_aa + eps I)^{-1}``, each step recomputes the
-    slack from ``z~`` itself, ``s = d~ - C~ z~``, and corrects ``w_a <- w_a - R s_a``,
-    ``z~ <- -(q~ + C~'w)``: iterative refinement towards the unregularized face solution,
-    at the accuracy of the rows themselves rather than of the Gram matrix ``H``.
+    With ``a`` the basis and ``R = T_aa``, each step recomputes the slack from ``z~`` itself,
+    ``s = d~ - C~ z~``, and corrects ``w_a <- w_a - R s_a``, ``z~ <- -(q~ + C~'w)`` on the
+    free variables (fixed ones stay at their bounds): iterative refinement towards the
+    unregularized face solution, at the accuracy of the rows themselves rather than of the
+    Gram matrix. A step is kept only if it lowers the scaled KKT error (on a singular face
+    ``R`` has entries ~1/eps and amplifies rounding).
 
     Args:
         C: ``(k, n)`` scaled rows. qt: ``(n,)``. dt: ``(k,)`` scaled right-hand sides.
         is_eq: ``(k,)`` bool. pr: the pivoting result. steps: refinement steps (static).
-
-    Returns:
-        ``(z~, w, err)``: scaled primal point, multipliers, and the scaled KKT error
-        ``max(primal infeasibility, |s_i| on positive multipliers, negative multipliers)``.
+        box: ``None`` or ``(lo, hi)`` scaled bounds ``(n,)``.
     """
+    n = qt.shape[0]
+    if box is None:
+        lo = jnp.full((n,), -jnp.inf, qt.dtype)
+        hi = jnp.full((n,), jnp.inf, qt.dtype)
+        fix_hi = fix_lo = jnp.zeros((n,), bool)
+    else:
+        lo, hi = box
+        fix_hi, fix_lo = pr.fix_hi, pr.fix_lo
     af = pr.basis.astype(C.dtype)
     R = pr.T * af[:, None] * af[None, :]
-
-    def kkt_error(zt, w):
-        s = dt - C @ zt
-        return scaled_kkt_error(s, w, is_eq), s
-
+    best = box_point(C, dt, qt, lo, hi, is_eq, pr.w, fix_hi, fix_lo)
     w = pr.w
-    zt = -(qt + C.T @ w)
-    err, s = kkt_error(zt, w)
     for _ in range(steps):
-        dw = -(R @ (s * af))
-        zt_n = zt - C.T @ dw
-        w_n = w + dw
-        err_n, s_n = kkt_error(zt_n, w_n)
-        # On a singular face (dependent active rows) R has entries ~1/eps and amplifies
-        # rounding in s: keep the better of the two points.
-        better = err_n < err
-        zt = jnp.where(better, zt_n, zt)
-        w = jnp.where(better, w_n, w)
-        s = jnp.where(better, s_n, s)
-        err = jnp.minimum(err, err_n)
-    w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
-    return zt, w, err
+        s = dt - C @ best.zt
+        w = w - R @ (s * af)
+        new = box_point(C, dt, qt, lo, hi, is_eq, w, fix_hi, fix_lo)
+        best = _better(new, best)
+        w = best.w
+    w = jnp.where(is_eq, best.w, jnp.maximum(best.w, 0.0))
+    return best._replace(w=w)

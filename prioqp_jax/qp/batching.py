@@ -1,0 +1,137 @@
+"""Batches in pieces: chunks of a few lanes (``lax.map`` over a ``vmap``), gathered rounds.
+
+Also the two ways the solver runs a stage on some lanes only: :func:`run_if` (a one-trip
+while loop that a batch skips when no lane needs it) and :func:`for_lanes` (the lanes that
+need it, gathered chunk by chunk).
+
+On a CPU a vmapped ``while_loop`` runs every lane as long as the slowest one, and a big
+batch's loop state falls out of cache; chunks of ``DEFAULT_CHUNK`` problems keep a rare long
+pivot sequence from holding up more than its own chunk and stay in cache (on the paper
+family 64 beat 32 by 5-18 % once a pivot step cost fewer kernels; 48, 96 and 128 or more
+were slower, see benchmarks/README_qp.md). Used by the forward
+(``solve_qp_batch`` and the ``vmap`` rule of ``solve_qp``) and by the backward pass.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+__all__ = ["DEFAULT_CHUNK", "chunked", "chunked_vmap", "for_lanes", "run_if", "with_batch_rule"]
+
+DEFAULT_CHUNK = 64
+
+
+def chunked(batched_fn, args, chunk):
+    """``batched_fn(*args)`` (a function of a leading batch axis) in chunks of ``chunk``.
+
+    Args:
+        batched_fn: maps arrays with a leading batch axis (e.g. ``jax.vmap(f)``).
+        args: pytree of arrays, all with the same leading batch size ``B``.
+        chunk: lanes per chunk (static); the last chunk is padded by repeating the last
+            problem, and the padding is dropped from the result.
+    """
+    B = jax.tree_util.tree_leaves(args)[0].shape[0]
+    chunk = max(1, min(int(chunk), B))
+    nch = -(-B // chunk)
+    pad = nch * chunk - B
+
+    def split(x):
+        if pad:
+            x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)])
+        return x.reshape((nch, chunk) + x.shape[1:])
+
+    out = lax.map(lambda a: batched_fn(*a), jax.tree_util.tree_map(split, tuple(args)))
+    return jax.tree_util.tree_map(lambda x: x.reshape((nch * chunk,) + x.shape[2:])[:B], out)
+
+
+def with_batch_rule(fn, batched_fn):
+    """``fn`` (one problem) whose ``vmap`` calls ``batched_fn`` instead.
+
+    A ``jax.custom_batching.custom_vmap`` rule: unbatched arguments are broadcast to the
+    batch, ``batched_fn`` maps the leading batch axis of every argument, and every output is
+    batched. Reverse-mode differentiation through the result is not supported (it is used
+    where a ``custom_vjp`` defines the derivative).
+    """
+    f = jax.custom_batching.custom_vmap(fn)
+
+    @f.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = jax.tree_util.tree_map(
+            lambda x, bat: x if bat else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
+            args, tuple(in_batched))
+        out = batched_fn(*args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return f
+
+
+def chunked_vmap(fn, chunk: int = DEFAULT_CHUNK):
+    """``fn`` (one problem) whose ``vmap`` runs in chunks of ``chunk`` lanes (:func:`chunked`)."""
+    return with_batch_rule(fn, lambda *args: chunked(jax.vmap(fn), args, chunk))
+
+
+def run_if(pred, fn, default):
+    """``fn()`` if ``pred`` else ``default``, as a while loop of at most one trip.
+
+    Unlike ``lax.cond`` (which ``vmap`` turns into running both branches for every lane),
+    a batched while loop runs its body only if some lane needs it, and keeps ``default`` on
+    the others: a rare stage costs nothing on batches that do not need it.
+    """
+    def body(carry):
+        return jnp.zeros_like(carry[0]), fn()
+
+    return lax.while_loop(lambda carry: carry[0], body, (pred, default))[1]
+
+
+def for_lanes(solve, args, out, todo, chunk):
+    """``solve`` on the lanes where ``todo`` holds, ``chunk`` lanes at a time, writing the
+    results into ``out``: the cost is that of ``ceil(count / chunk)`` chunks, however the
+    lanes are spread over the batch, and one hard lane does not make the whole batch take
+    a slow stage.
+
+    The lanes are gathered (their indices compacted by ``jnp.nonzero`` with a static size);
+    when every lane is to be solved they are sliced instead, chunk by chunk, which spares
+    the gathers of the throughput path.
+
+    Args:
+        solve: maps a pytree of ``chunk`` lanes of ``args`` to a pytree like ``out`` (each
+            leaf with a leading axis ``chunk``); a padding slot holds a copy of a real lane.
+        args: pytree of ``(B, ...)`` arrays.
+        out: pytree of ``(B, ...)`` results, overwritten on the solved lanes.
+        todo: bool ``(B,)``.
+        chunk: lanes per call (static, at most ``B``).
+    """
+    B = todo.shape[0]
+    chunk = max(1, min(int(chunk), B))
+    count = jnp.sum(todo.astype(jnp.int32))
+    every = count == B
+    idx = jnp.nonzero(todo, size=B, fill_value=B)[0]
+    # (pad the index list to whole chunks; padding slots point past the batch)
+    nch = -(-B // chunk)
+    idx = jnp.concatenate([idx, jnp.full((nch * chunk - B,), B, idx.dtype)])
+    tree = jax.tree_util
+
+    def body(carry):
+        i, out = carry
+        start = i * chunk
+        sel = lax.dynamic_slice(idx, (start,), (chunk,))
+        # every lane: a contiguous slice (the last chunk may be clamped back, overlapping
+        # the previous one, which recomputes a few lanes identically)
+        first = jnp.minimum(start, B - chunk)
+        sel = jnp.where(every, first + jnp.arange(chunk), sel)
+        safe = jnp.minimum(sel, B - 1)
+        sub = lax.cond(every,
+                       lambda: tree.tree_map(lambda x: lax.dynamic_slice_in_dim(x, first, chunk),
+                                             args),
+                       lambda: tree.tree_map(lambda x: x[safe], args))
+        res = solve(sub)
+        out = lax.cond(every,
+                       lambda: tree.tree_map(
+                           lambda a, s: lax.dynamic_update_slice_in_dim(a, s, first, 0), out, res),
+                       lambda: tree.tree_map(lambda a, s: a.at[sel].set(s, mode="drop"), out, res))
+        return i + 1, out
+
+    n_todo = -(-count // chunk)
+    return lax.while_loop(lambda c: c[0] < n_todo, body, (jnp.zeros((), count.dtype), out))[1]

@@ -1,0 +1,129 @@
+"""The checks behind the statuses, on the returned point, in the caller's units.
+
+Whatever the solver did internally, the final status is decided here on the unscaled data:
+
+* ``SOLVED`` needs :func:`kkt_residual` ``<= tol``: every row, bound, stationarity and
+  complementarity condition relative to its own scale (see :class:`QPSolution`);
+* ``PRIMAL_INFEASIBLE`` needs :func:`farkas_certificate`: ``y >= 0`` with
+  ``G'y + A'y_eq + y_ub - y_lb ~ 0`` and ``h'y + b'y_eq + ub'y_ub - lb'y_lb < 0``;
+* ``DUAL_INFEASIBLE`` needs :func:`unbounded_certificate`: a direction ``d`` with
+  ``P d ~ 0``, ``G d <= 0``, ``A d = 0``, within the bounds' recession cone, ``q'd < 0``.
+
+Every ratio is computed so that a huge or tiny scale cannot overflow into a false pass: an
+overflow gives ``inf`` or NaN, which fails every test.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def _ratio(num, den):
+    """``num / den`` elementwise with ``0 / 0 = 0`` and ``x / 0 = inf`` (``x > 0``)."""
+    return jnp.where(num == 0, 0.0, num / jnp.where(den > 0, den, 0.0))
+
+
+def _max(x):
+    """Largest entry, NaN counted as infinite."""
+    return jnp.max(jnp.where(jnp.isnan(x), jnp.inf, x), initial=0.0)
+
+
+def kkt_residual(P, q, G, h, A, b, lb, ub, z, y_ineq, y_eq, y_lb, y_ub, *, bounds=True):
+    """The largest relative KKT violation of ``(z, y)`` (``QPSolution.kkt_residual``).
+
+    Rows with ``h = +inf`` and infinite bounds are absent. Args are one problem's data
+    (``P (n,)`` or ``(n, n)``, ``q (n,)``, ``G (m, n)``, ``h (m,)``, ``A (p, n)``, ``b (p,)``,
+    ``lb, ub (n,)``) and its point and multipliers; ``bounds=False`` (static) skips the
+    bound terms of a problem without bounds.
+    """
+    zinf = jnp.max(jnp.abs(z), initial=0.0)
+    Pz = P * z if P.ndim == 1 else P @ z
+    Gn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
+    stat = Pz + q + G.T @ y_ineq
+    scale = jnp.maximum(jnp.max(jnp.abs(Pz), initial=0.0), jnp.max(jnp.abs(q), initial=0.0))
+    scale = jnp.maximum(scale, jnp.max(Gn * jnp.abs(y_ineq), initial=0.0))
+    parts = []
+    if A.shape[0]:
+        An = jnp.max(jnp.abs(A), axis=1, initial=0.0)
+        stat = stat + A.T @ y_eq
+        scale = jnp.maximum(scale, jnp.max(An * jnp.abs(y_eq), initial=0.0))
+        parts.append(_ratio(jnp.abs(A @ z - b), jnp.maximum(jnp.abs(b), An * zinf)))
+    if bounds:
+        stat = stat + y_ub - y_lb
+        scale = jnp.maximum(scale, jnp.maximum(jnp.max(jnp.abs(y_ub), initial=0.0),
+                                               jnp.max(jnp.abs(y_lb), initial=0.0)))
+    # rows: violation, complementarity (the smaller of the relative slack and the relative
+    # multiplier, for a row with a multiplier), sign; an absent row must carry none
+    present = h < jnp.inf
+    h0 = jnp.where(present, h, 0.0)
+    row_scale = jnp.maximum(jnp.abs(h0), Gn * zinf)
+    slack = _ratio(h0 - G @ z, row_scale)
+    mult = _ratio(Gn * y_ineq, scale)
+    rows = jnp.maximum(-slack, jnp.where(y_ineq != 0, jnp.minimum(jnp.abs(mult), jnp.abs(slack)),
+                                         0.0))
+    rows = jnp.maximum(rows, -mult)
+    parts.append(jnp.where(present, rows, jnp.where(y_ineq != 0, jnp.inf, 0.0)))
+    if bounds:
+        for bound, y, sign in ((ub, y_ub, 1.0), (lb, y_lb, -1.0)):
+            has = jnp.abs(bound) < jnp.inf
+            b0 = jnp.where(has, bound, 0.0)
+            sl = _ratio(sign * (b0 - z), jnp.maximum(jnp.abs(b0), zinf))
+            mu = _ratio(y, scale)
+            val = jnp.maximum(jnp.maximum(-sl, -mu),
+                              jnp.where(y != 0, jnp.minimum(jnp.abs(mu), jnp.abs(sl)), 0.0))
+            parts.append(jnp.where(has, val, jnp.where(y != 0, jnp.inf, 0.0)))
+    parts.append(_ratio(jnp.max(jnp.abs(stat), initial=0.0), scale)[None])
+    res = _max(jnp.concatenate(parts))
+    return jnp.where(jnp.all(jnp.isfinite(z)), res, jnp.inf)
+
+
+def farkas_certificate(G, h, A, b, lb, ub, y_ineq, y_eq, y_lb, y_ub):
+    """True when ``(y_ineq, y_eq, y_lb, y_ub)`` proves ``Gz <= h, Az = b, lb <= z <= ub``
+    infeasible: nonnegative where it must be, ``|G'y + A'y_eq + y_ub - y_lb|_inf`` at most
+    ``sqrt(ulp)`` of the largest sum of its terms' magnitudes, and ``h'y + b'y_eq +
+    ub'y_ub - lb'y_lb`` negative by more than ``64 ulp`` of the sum of its terms'
+    magnitudes (so that rounding cannot account for it). Absent rows and bounds must carry
+    no multiplier."""
+    dtype = y_ineq.dtype
+    ulp = jnp.finfo(dtype).eps
+    present = h < jnp.inf
+    has_ub, has_lb = ub < jnp.inf, lb > -jnp.inf
+    r = G.T @ y_ineq + A.T @ y_eq + y_ub - y_lb
+    terms = jnp.abs(G).T @ jnp.abs(y_ineq) + jnp.abs(A).T @ jnp.abs(y_eq) + jnp.abs(y_ub) \
+        + jnp.abs(y_lb)
+    h0, ub0, lb0 = (jnp.where(present, h, 0.0), jnp.where(has_ub, ub, 0.0),
+                    jnp.where(has_lb, lb, 0.0))
+    gap = h0 @ y_ineq + b @ y_eq + ub0 @ y_ub - lb0 @ y_lb
+    gap_terms = (jnp.abs(h0) @ jnp.abs(y_ineq) + jnp.abs(b) @ jnp.abs(y_eq)
+                 + jnp.abs(ub0) @ jnp.abs(y_ub) + jnp.abs(lb0) @ jnp.abs(y_lb))
+    signs = jnp.all(y_ineq >= 0) & jnp.all(y_lb >= 0) & jnp.all(y_ub >= 0)
+    absent = (jnp.any(~present & (y_ineq != 0)) | jnp.any(~has_ub & (y_ub != 0))
+              | jnp.any(~has_lb & (y_lb != 0)))
+    small = jnp.max(jnp.abs(r), initial=0.0) <= jnp.sqrt(ulp) * jnp.max(terms, initial=0.0)
+    negative = gap < -64 * ulp * gap_terms
+    finite = jnp.isfinite(gap) & jnp.all(jnp.isfinite(r))
+    return signs & ~absent & small & negative & finite
+
+
+def unbounded_certificate(P, q, G, h, A, b, lb, ub, d):
+    """True when the direction ``d (n,)`` proves the objective unbounded below on a
+    nonempty feasible set's recession cone: ``|P d|``, the rows' ``(G d)_+``, ``|A d|`` and
+    the bounds' wrong-way components at most ``sqrt(ulp)`` of their scales, and ``q'd`` below
+    ``-sqrt(ulp) |q|_inf |d|_inf``. (Feasibility itself is what the caller certifies with a
+    point; this only certifies the direction.)"""
+    ulp = jnp.finfo(d.dtype).eps
+    tol = jnp.sqrt(ulp)
+    dinf = jnp.max(jnp.abs(d), initial=0.0)
+    present = h < jnp.inf
+    Pd = P * d if P.ndim == 1 else P @ d
+    Pn = jnp.max(jnp.abs(P), initial=0.0) if P.ndim == 1 else jnp.max(
+        jnp.sum(jnp.abs(P), axis=1), initial=0.0)
+    ok = jnp.max(jnp.abs(Pd), initial=0.0) <= tol * Pn * dinf
+    Gn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
+    An = jnp.max(jnp.abs(A), axis=1, initial=0.0)
+    ok &= jnp.all(jnp.where(present, G @ d <= tol * Gn * dinf, True))
+    ok &= jnp.all(jnp.abs(A @ d) <= tol * An * dinf)
+    ok &= jnp.all(jnp.where(ub < jnp.inf, d <= tol * dinf, True))
+    ok &= jnp.all(jnp.where(lb > -jnp.inf, d >= -tol * dinf, True))
+    ok &= q @ d < -tol * jnp.max(jnp.abs(q), initial=0.0) * dinf
+    return ok & (dinf > 0) & jnp.all(jnp.isfinite(d))

@@ -1,0 +1,168 @@
+"""One batched solve: the stages over a batch, each on the problems that need it.
+
+For a batch of ``B`` problems of one shape (``solve_qp_batch``, and ``vmap(solve_qp)``
+through its batching rule; a single ``solve_qp`` is a batch of one):
+
+1. Every stage inspects its problems itself (:func:`prioqp_jax.qp.scaling.inspect`: the data
+   are read once per stage, while they are in cache) and checks its point on the original
+   problem (:mod:`prioqp_jax.qp.certificate`).
+2. *Warm faces* (warm starts only): every problem, batch-wide, no loop
+   (:func:`prioqp_jax.qp.stages.warm_stage`).
+3. *Fast path*: principal pivoting, 4. *QR face solves* and 5. the *safeguarded path*,
+   each on the problems that need it only, in chunks of ``chunk`` problems gathered from
+   the batch (:func:`prioqp_jax.qp.batching.for_lanes`; a cold start's fast path slices the
+   whole batch). A vmapped while loop runs every lane of a chunk as long as the slowest, so
+   one hard problem holds up its own chunk only, and a rare stage costs a chunk or two.
+6. *Proximal outer steps* for a singular Hessian, then back to 3. for those problems.
+7. *Statuses* from the checks on the unscaled data (:mod:`prioqp_jax.qp.certificate`).
+
+Proximal steps. For a singular ``P`` the stages would divide by zero, so the solver takes
+proximal-point steps on the primal, as OSQP and ProxQP do::
+
+    z_{j+1} = argmin  1/2 z'Pz + q'z + rho/2 |z - z_j|^2   s.t. the constraints,
+
+each a strictly convex problem (``P + rho I``, linear term ``q - rho z_j``) solved by the
+stages as usual, warm-started from the previous step's face. Its fixed points are exactly
+the solutions; on polyhedral problems the iteration reaches the optimal face after
+finitely many steps and then converges like iterative refinement. It stops when the point
+passes the certificate on the *original* problem (``kkt_residual <= tol``), when a step
+proves the constraints infeasible (a Farkas ray: feasibility does not depend on ``P``),
+after ``prox_steps`` steps (``MAX_ITER``), or when the steps keep their length along one
+direction that proves the objective unbounded below (``DUAL_INFEASIBLE``: ``P d = 0``,
+``q'd < 0``, no row or bound blocking ``d``).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from prioqp_jax.qp.batching import for_lanes
+from prioqp_jax.qp.certificate import unbounded_certificate
+from prioqp_jax.qp.solution import QPSolution, QPStatus
+from prioqp_jax.qp.stages import (
+    LaneData,
+    LaneResult,
+    Settings,
+    Stage,
+    empty_result,
+    fast_stage,
+    join_rows,
+    qr_stage,
+    safeguard_stage,
+    split_rows,
+    warm_stage,
+)
+
+
+class SolveSettings(NamedTuple):
+    """Static settings of one batched solve (hashable).
+
+    Attributes:
+        stages: the stages' :class:`prioqp_jax.qp.stages.Settings`.
+        tol: the certificate tolerance (``SOLVED`` needs ``kkt_residual <= tol``).
+        chunk: problems per chunk of the fast path.
+        prox_steps: proximal outer steps at most (singular Hessians).
+    """
+
+    stages: Settings
+    tol: float
+    chunk: int
+    prox_steps: int = 200
+
+
+class _Loop(NamedTuple):
+    lanes: LaneResult
+    center: jax.Array  # (B, n) proximal centres
+    last_move: jax.Array  # (B,) length of the last proximal step
+    outer: jax.Array  # (B,) proximal steps taken
+    unbounded: jax.Array  # (B,) bool
+
+
+def batched_solve(data: LaneData, init: QPSolution | None, s: SolveSettings) -> QPSolution:
+    """Solve every problem of ``data`` (each leaf with a leading batch axis ``B``);
+    ``init`` (batched, or None for a cold start) holds the warm start."""
+    cfg = s.stages
+    B, n = data.q.shape
+    m, p = data.G.shape[1], data.A.shape[1]
+    dtype = data.q.dtype
+    bound_rows = cfg.bound_rows
+    k = p + m + (2 * n if bound_rows else 0)
+    chunk = min(s.chunk, B)
+    every = jnp.ones((B,), bool)
+    lanes = jax.vmap(lambda st: empty_result(n, k, dtype, st))(
+        jnp.full((B,), Stage.FAST, jnp.int32))
+    center = jnp.zeros((B, n), dtype)
+    if init is not None:
+        y = join_rows(init.y_ineq, init.y_eq, init.y_lb, init.y_ub, bound_rows)
+        zero = jnp.zeros_like(init.y_lb)
+        lanes = lanes._replace(z=init.z, y=y, y_lb=zero if bound_rows else init.y_lb,
+                               y_ub=zero if bound_rows else init.y_ub)
+        # 2. the previous faces, batch-wide
+        lanes = for_lanes(jax.vmap(lambda a: warm_stage(*a, cfg=cfg)), (data, center, lanes),
+                          lanes, every, chunk)
+
+    def stage(lanes, center, fn, code):
+        """``fn`` on the problems at stage ``code``, in chunks."""
+        return for_lanes(jax.vmap(lambda a: fn(*a, cfg=cfg)), (data, center, lanes), lanes,
+                         lanes.stage == code, chunk)
+
+    def body(st: _Loop) -> _Loop:
+        busy = st.lanes.stage != Stage.DONE
+        # 3.-5. the fast path, the QR face solves, the safeguarded path
+        lanes = stage(st.lanes, st.center, fast_stage, Stage.FAST)
+        lanes = stage(lanes, st.center, qr_stage, Stage.QR)
+        lanes = stage(lanes, st.center, safeguard_stage, Stage.SAFEGUARD)
+        # 6. another proximal step where a singular Hessian's step is not the answer yet
+        moved = busy & lanes.singular
+        move = jnp.max(jnp.abs(lanes.z - st.center), axis=-1)
+        ray = (lanes.z - st.center) / jnp.where(move > 0, move, 1.0)[:, None]
+        unbounded = moved & (st.outer >= 1) & (move >= 0.5 * st.last_move) & jax.vmap(
+            unbounded_certificate)(data.P, data.q, data.G, data.h, data.A, data.b, data.lb,
+                                   data.ub, ray)
+        again = (moved & lanes.converged & ~lanes.infeasible & ~unbounded
+                 & (lanes.residual > s.tol) & (move > 0))
+        out_of_steps = again & (st.outer + 1 >= s.prox_steps)
+        again = again & ~out_of_steps
+        lanes = lanes._replace(
+            z=jnp.where(unbounded[:, None], ray, lanes.z),
+            converged=lanes.converged & ~out_of_steps,
+            stage=jnp.where(again, Stage.FAST, lanes.stage).astype(jnp.int32))
+        return _Loop(lanes, jnp.where(again[:, None], lanes.z, st.center),
+                     jnp.where(moved, move, st.last_move),
+                     st.outer + (moved & again).astype(jnp.int32), st.unbounded | unbounded)
+
+    st = _Loop(lanes, center, jnp.full((B,), jnp.inf, dtype), jnp.zeros((B,), jnp.int32),
+               jnp.zeros((B,), bool))
+    st = jax.lax.while_loop(lambda st: jnp.any(st.lanes.stage != Stage.DONE), body, st)
+    split = partial(split_rows, p=p, m=m, n=n, bound_rows=bound_rows)
+    return _solution(st.lanes, st.unbounded, st.outer, s, split)
+
+
+def _solution(lanes: LaneResult, unbounded, outer, s: SolveSettings, split) -> QPSolution:
+    """Statuses and the :class:`QPSolution` of the batch (module docstring, step 7)."""
+    y_ineq, y_eq, y_lb, y_ub = split(lanes)
+    z = lanes.z
+    good = lanes.finite & lanes.convex
+    solved = lanes.converged & (lanes.residual <= s.tol) & jnp.all(jnp.isfinite(z), axis=-1)
+    status = jnp.where(
+        ~lanes.finite, QPStatus.NONFINITE_INPUT,
+        jnp.where(~lanes.convex, QPStatus.NOT_CONVEX,
+                  jnp.where(lanes.infeasible, QPStatus.PRIMAL_INFEASIBLE,
+                            jnp.where(unbounded, QPStatus.DUAL_INFEASIBLE,
+                                      jnp.where(solved, QPStatus.SOLVED,
+                                                jnp.where(lanes.converged, QPStatus.INACCURATE,
+                                                          QPStatus.MAX_ITER)))))).astype(jnp.int32)
+    keep = good[:, None]
+
+    def clean(a):
+        return jnp.where(keep & jnp.isfinite(a), a, 0.0)
+
+    return QPSolution(
+        z=clean(z), y_ineq=clean(y_ineq), y_eq=clean(y_eq), y_lb=clean(y_lb),
+        y_ub=clean(y_ub), status=status, iterations=(lanes.iterations + outer).astype(jnp.int32),
+        kkt_residual=jnp.where(good & jnp.isfinite(lanes.residual) | ~good, jnp.where(
+            good, lanes.residual, 0.0), jnp.inf).astype(z.dtype))

@@ -1,0 +1,333 @@
+"""The stages of one solve, each a function of one problem (batched with ``vmap``).
+
+Every stage takes the problem's data and what the previous stage left (a
+:class:`LaneResult` in the caller's units), scales the problem itself
+(:func:`scaled_problem`), and returns a new :class:`LaneResult` whose ``stage`` says what
+the problem still needs:
+
+1. :func:`warm_stage` (warm starts only): the previous solution's face -- its active rows
+   and the variables at a bound -- solved as it is, by one factorization of the reduced
+   system and a certificate. No loop: in a closed loop the face rarely changes, and every
+   problem of a batch costs the same.
+2. :func:`fast_stage`: principal pivoting with bounds as bounds
+   (:mod:`prioqp_jax.qp.pivot`), from the warm face or from scratch, then one refinement
+   step with the tableau's face inverse. In float32 a face whose Gram matrix is
+   ill-conditioned goes to the QR stage (a Gram-based point loses ``kappa(H_aa)`` ulp); in
+   float64 so does a face it cannot certify (dependent active rows, ~0.5 % of the paper
+   family).
+3. :func:`qr_stage`: the QR face solve (:mod:`prioqp_jax.qp.face`) from the fast path's own
+   face.
+4. :func:`safeguard_stage`: the proximal dual active-set loop, face refinement and the
+   Farkas ray (:mod:`prioqp_jax.qp.safeguard`); every problem ends here at the latest.
+
+:mod:`prioqp_jax.qp.driver` runs them over a batch, each stage on the problems that need it.
+A stage *certifies* a point when its scaled KKT error is within ``FAST_MARGIN * tol``; the
+final status is decided on the unscaled point (:mod:`prioqp_jax.qp.certificate`).
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from prioqp_jax.qp.batching import run_if
+from prioqp_jax.qp.certificate import farkas_certificate, kkt_residual
+from prioqp_jax.qp.face import face_solve, low_precision
+from prioqp_jax.qp.linalg import cho_solve, cholesky, masked_face_matrix
+from prioqp_jax.qp.pivot import box_point, principal_pivoting, reduced_dual, tableau_polish
+from prioqp_jax.qp.rows import join_multipliers, row_view, split_multipliers
+from prioqp_jax.qp.safeguard import safeguarded_solve
+from prioqp_jax.qp.scaling import (
+    Inspection,
+    ScaledQP,
+    bound_rows,
+    inspect,
+    scale,
+    unscale_bounds,
+    unscale_primal,
+    unscale_rows,
+)
+
+#: A stage certifies its point when the scaled KKT error is within this many ``tol``:
+#: points borderline to ``tol`` get the next stage's refinement.
+FAST_MARGIN = 5.0
+#: float32 only: a face whose regularized inverse ``(H_aa + eps I)^{-1}`` has an entry above
+#: this (``kappa(H_aa) >= 100``, as ``H`` has a unit diagonal) is re-solved by QR: on the
+#: paper family (priority rows with l ~ 1e-6..1e-3) the Gram-based point is then off by up
+#: to 4e-3 in z although its scaled KKT error is ~1e-7.
+ILL_CONDITIONED_FACE = 100.0
+
+
+class Stage(enum.IntEnum):
+    """What a problem still needs (``LaneResult.stage``)."""
+
+    DONE = 0  # a final outcome: certified, infeasible, or out of stages
+    FAST = 1  # principal pivoting (from the warm face, or cold)
+    QR = 2  # the QR face solve from the fast path's face
+    SAFEGUARD = 3  # the safeguarded loop
+
+
+class Settings(NamedTuple):
+    """Static settings of one solve (hashable).
+
+    Attributes:
+        tol: scaled KKT tolerance of the stages. eps: proximal regularization of the dual.
+        max_iter: iteration cap (pivots + safeguarded steps).
+        box: bounds are handled as bounds (diagonal Hessian with bounds).
+        bound_rows: bounds enter as rows (dense Hessian with bounds).
+    """
+
+    tol: float
+    eps: float
+    max_iter: int
+    box: bool
+    bound_rows: bool
+
+
+class LaneData(NamedTuple):
+    """One problem: ``P (n,)`` or ``(n, n)``, ``q (n,)``, ``G (m, n)``, ``h (m,)``, ``A (p, n)``,
+    ``b (p,)``, ``lb (n,)``, ``ub (n,)`` (``+-inf``: no bound)."""
+
+    P: jax.Array
+    q: jax.Array
+    G: jax.Array
+    h: jax.Array
+    A: jax.Array
+    b: jax.Array
+    lb: jax.Array
+    ub: jax.Array
+
+
+class LaneResult(NamedTuple):
+    """A stage's outcome for one problem, in the caller's units.
+
+    Attributes:
+        z: ``(n,)`` point. y: ``(k,)`` row multipliers, equality rows first (then bound
+            rows for a dense Hessian with bounds). y_lb, y_ub: ``(n,)`` bound multipliers
+            (bounds as bounds).
+        err: the scaled KKT error of the point (what the stages certify).
+        residual: ``kkt_residual`` of the point on the original problem.
+        iterations: int32.
+        converged: a stage certified the point.
+        infeasible: ``y`` (with ``y_lb, y_ub``) is a Farkas certificate that proves the
+            problem infeasible, checked in the caller's units.
+        finite, convex, singular: the inspection's verdicts (:class:`Inspection`).
+        stage: int32 :class:`Stage`.
+    """
+
+    z: jax.Array
+    y: jax.Array
+    y_lb: jax.Array
+    y_ub: jax.Array
+    err: jax.Array
+    residual: jax.Array
+    iterations: jax.Array
+    converged: jax.Array
+    infeasible: jax.Array
+    finite: jax.Array
+    convex: jax.Array
+    singular: jax.Array
+    stage: jax.Array
+
+
+def empty_result(n: int, k: int, dtype, stage) -> LaneResult:
+    """A zero :class:`LaneResult` at ``stage``."""
+    zn = jnp.zeros((n,), dtype)
+    no, inf = jnp.zeros((), bool), jnp.asarray(jnp.inf, dtype)
+    return LaneResult(z=zn, y=jnp.zeros((k,), dtype), y_lb=zn, y_ub=zn, err=inf, residual=inf,
+                      iterations=jnp.zeros((), jnp.int32), converged=no, infeasible=no,
+                      finite=no, convex=no, singular=no, stage=jnp.asarray(stage, jnp.int32))
+
+
+def split_rows(r: LaneResult, p: int, m: int, n: int, bound_rows: bool):
+    """``(y_ineq (m,), y_eq (p,), y_lb (n,), y_ub (n,))`` of a result in the caller's layout
+    (works with or without a leading batch axis)."""
+    y_eq, y_ineq = r.y[..., :p], r.y[..., p:p + m]
+    if bound_rows:
+        return y_ineq, y_eq, r.y[..., p + m + n:], r.y[..., p + m:p + m + n]
+    return y_ineq, y_eq, r.y_lb, r.y_ub
+
+
+def join_rows(y_ineq, y_eq, y_lb, y_ub, bound_rows: bool):
+    """The row multipliers ``y`` of a result from the caller's layout (inverse of
+    :func:`split_rows`)."""
+    parts = [y_eq, y_ineq] + ([y_ub, y_lb] if bound_rows else [])
+    return jnp.concatenate(parts, axis=-1)
+
+
+def scaled_problem(data: LaneData, insp: Inspection, center, cfg: Settings) -> ScaledQP:
+    """The scaled problem of ``data`` (:mod:`prioqp_jax.qp.scaling`), with the proximal
+    shift ``P + rho I``, ``q - rho center`` of a singular Hessian."""
+    good = insp.good & ~insp.trivially_infeasible
+    q = data.q - insp.rho * center
+    p = data.A.shape[0]
+    C = jnp.concatenate([data.A, data.G])
+    d = jnp.concatenate([data.b, data.h])
+    if cfg.bound_rows:
+        Cb, db = bound_rows(data.lb, data.ub)
+        C = jnp.concatenate([C, Cb])
+        d = jnp.concatenate([d, db])
+    is_eq = jnp.arange(C.shape[0]) < p
+    return scale(insp.factor, q, C, d, is_eq, data.lb, data.ub, good)
+
+
+def _prepare(data: LaneData, center, cfg: Settings):
+    insp = inspect(*data)
+    return insp, scaled_problem(data, insp, center, cfg)
+
+
+def _to_scaled(sq: ScaledQP, r: LaneResult):
+    """Scaled ``(w (k,), mu_hi (n,), mu_lo (n,))`` of a result (finite, signs enforced)."""
+    w = r.y * sq.row_scale / sq.sigma
+    w = jnp.where(jnp.isfinite(w), w, 0.0)
+    w = jnp.where(sq.is_eq, w, jnp.maximum(w, 0.0))
+    den = sq.sigma * sq.factor if sq.factor.ndim == 1 else sq.sigma
+    mu_hi = jnp.where(sq.hi < jnp.inf, jnp.maximum(r.y_ub / den, 0.0), 0.0)
+    mu_lo = jnp.where(sq.lo > -jnp.inf, jnp.maximum(r.y_lb / den, 0.0), 0.0)
+    mu_hi = jnp.where(jnp.isfinite(mu_hi), mu_hi, 0.0)
+    mu_lo = jnp.where(jnp.isfinite(mu_lo) & (mu_hi == 0), mu_lo, 0.0)
+    return w, mu_hi, mu_lo
+
+
+def _result(data: LaneData, insp: Inspection, sq: ScaledQP, zt, w, mu_hi, mu_lo, err,
+            iterations, converged, ray, stage, cfg: Settings) -> LaneResult:
+    """The :class:`LaneResult` of a stage's scaled point: unscaled, with its certificate.
+
+    ``ray``: the stage found a Farkas ray in ``w`` (scaled proof); it counts as infeasible
+    once the caller-unit check agrees. A trivially infeasible problem gets its own ray.
+    """
+    z = unscale_primal(sq, zt)
+    y = unscale_rows(sq, w)
+    if cfg.box:
+        y_ub, y_lb = unscale_bounds(sq, mu_hi), unscale_bounds(sq, mu_lo)
+    else:
+        y_ub = y_lb = jnp.zeros_like(z)
+    trivial = insp.trivially_infeasible
+    y = jnp.where(trivial, join_rows(insp.ray_ineq, insp.ray_eq, insp.ray_lb, insp.ray_ub,
+                                     cfg.bound_rows), y)
+    y_lb = jnp.where(trivial & ~cfg.bound_rows, insp.ray_lb, y_lb)
+    y_ub = jnp.where(trivial & ~cfg.bound_rows, insp.ray_ub, y_ub)
+    ray = ray | trivial
+    # a Farkas ray is returned scaled to max 1
+    big = jnp.max(jnp.abs(jnp.concatenate([y, y_lb, y_ub])), initial=0.0)
+    norm = jnp.where(ray & (big > 0), big, 1.0)
+    r = LaneResult(z=z, y=y / norm, y_lb=y_lb / norm, y_ub=y_ub / norm, err=err,
+                   residual=jnp.zeros((), z.dtype), iterations=iterations.astype(jnp.int32),
+                   converged=converged & insp.good & ~trivial, infeasible=ray,
+                   finite=insp.finite, convex=insp.convex, singular=insp.singular,
+                   stage=jnp.asarray(jnp.where(insp.good & ~trivial, stage, Stage.DONE),
+                                     jnp.int32))
+    p, m, n = data.A.shape[0], data.G.shape[0], data.q.shape[0]
+    y_ineq, y_eq, ylb, yub = split_rows(r, p, m, n, cfg.bound_rows)
+    residual = kkt_residual(data.P, data.q, data.G, data.h, data.A, data.b, data.lb, data.ub,
+                            r.z, y_ineq, y_eq, ylb, yub, bounds=cfg.box or cfg.bound_rows)
+    farkas = run_if(ray, lambda: farkas_certificate(data.G, data.h, data.A, data.b, data.lb,
+                                                    data.ub, y_ineq, y_eq, ylb, yub),
+                    jnp.zeros((), bool))
+    return r._replace(residual=residual, infeasible=ray & farkas & insp.good)
+
+
+def _certified(pt, cfg: Settings):
+    return (pt.err <= FAST_MARGIN * cfg.tol) & jnp.all(jnp.isfinite(pt.zt)) \
+        & jnp.all(jnp.isfinite(pt.w))
+
+
+def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
+    """Solve the face of ``prev`` (its positive multipliers and equality rows, its
+    variables with a positive bound multiplier) by one Cholesky factorization of the
+    reduced face system plus one refinement step; ``DONE`` when certified, else ``FAST``
+    (with ``prev``'s multipliers kept as the fast path's warm start)."""
+    insp, sq = _prepare(data, center, cfg)
+    w0, mh0, ml0 = _to_scaled(sq, prev)
+    a = sq.is_eq | (w0 > 0)
+    k = w0.shape[0]
+    if cfg.box:
+        fix_hi, fix_lo = mh0 > 0, ml0 > 0
+        M, cF = reduced_dual(sq.H, sq.c, sq.C, sq.qt, sq.lo, sq.hi, fix_hi, fix_lo, cfg.eps)
+        M = M - cfg.eps * jnp.eye(k, dtype=M.dtype)
+    else:
+        fix_hi = fix_lo = jnp.zeros_like(sq.qt, bool)
+        M, cF = sq.H, sq.c
+    L = cholesky(masked_face_matrix(M, a, cfg.eps))
+    w = jnp.where(a, cho_solve(L, jnp.where(a, -cF, 0.0)), 0.0)
+    pt = box_point(sq.C, sq.d, sq.qt, sq.lo, sq.hi, sq.is_eq, w, fix_hi, fix_lo)
+    s = sq.d - sq.C @ pt.zt
+    w2 = w - jnp.where(a, cho_solve(L, jnp.where(a, s, 0.0)), 0.0)
+    pt2 = box_point(sq.C, sq.d, sq.qt, sq.lo, sq.hi, sq.is_eq, w2, fix_hi, fix_lo)
+    pt = jax.tree_util.tree_map(lambda x, y: jnp.where(pt2.err < pt.err, x, y), pt2, pt)
+    ok = _certified(pt, cfg)
+    out = _result(data, insp, sq, pt.zt, pt.w, pt.mu_hi, pt.mu_lo, pt.err, prev.iterations,
+                  ok, jnp.zeros((), bool), jnp.where(ok, Stage.DONE, Stage.FAST), cfg)
+    # an uncertified lane keeps the warm start it came with
+    return jax.tree_util.tree_map(lambda new, old: jnp.where(ok | (out.stage == Stage.DONE),
+                                                             new, old), out,
+                                  prev._replace(stage=out.stage))
+
+
+def fast_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
+    """Principal pivoting from ``prev``'s face (none: a cold start), then the tableau polish
+    (module docstring). Hands on to ``QR`` or ``SAFEGUARD`` what it cannot certify."""
+    insp, sq = _prepare(data, center, cfg)
+    w0, mh0, ml0 = _to_scaled(sq, prev)
+    W0, fix0 = w0 > 0, ((mh0 > 0, ml0 > 0) if cfg.box else None)
+    box = (sq.C, sq.qt, sq.lo, sq.hi) if cfg.box else None
+    pr = principal_pivoting(sq.H, sq.c, sq.is_eq, W0, eps=cfg.eps, tol=cfg.tol,
+                            max_pivots=max(cfg.max_iter // 2, 1), box=box, fix0=fix0)
+    pt = tableau_polish(sq.C, sq.qt, sq.d, sq.is_eq, pr,
+                        box=(sq.lo, sq.hi) if cfg.box else None)
+    fast = pr.done & _certified(pt, cfg)
+    if low_precision(sq.C.dtype):
+        face = pr.basis[:, None] & pr.basis[None, :]
+        needs_qr = jnp.max(jnp.where(face, jnp.abs(pr.T), 0.0), initial=0.0) > ILL_CONDITIONED_FACE
+    else:
+        needs_qr = ~fast
+    # (an ill-conditioned face goes to the QR first even when the Gram-based point missed
+    # the tolerance: the QR point usually passes, and the QR stage hands on to the
+    # safeguarded path what it cannot certify)
+    stage = jnp.where(needs_qr & pr.done, Stage.QR,
+                      jnp.where(fast, Stage.DONE, Stage.SAFEGUARD))
+    return _result(data, insp, sq, pt.zt, pt.w, pt.mu_hi, pt.mu_lo, pt.err,
+                   prev.iterations + pr.iterations, fast & (stage == Stage.DONE),
+                   jnp.zeros((), bool), stage, cfg)
+
+
+def qr_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
+    """The QR face solve from ``prev``'s face (the fast path's): ``DONE`` when certified;
+    otherwise ``prev`` goes on to the safeguarded path (a certified Gram-based point of a
+    float32 ill-conditioned face that the QR could not improve is kept as it is)."""
+    insp, sq = _prepare(data, center, cfg)
+    k, n = sq.C.shape
+    if k + (2 * n if cfg.box else 0) == 0:  # no rows, no bounds: the fast path's answer
+        return prev._replace(stage=jnp.asarray(Stage.DONE, jnp.int32))
+    rq = row_view(sq, cfg.box)
+    w0, mh0, ml0 = _to_scaled(sq, prev)
+    zt, wx, err = face_solve(rq, join_multipliers(w0, mh0, ml0, cfg.box), cfg.tol)
+    w, mu_hi, mu_lo = split_multipliers(wx, k, n, cfg.box)
+    ok = (err <= FAST_MARGIN * cfg.tol) & jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(wx))
+    out = _result(data, insp, sq, zt, w, mu_hi, mu_lo, err, prev.iterations, ok,
+                  jnp.zeros((), bool), jnp.where(ok, Stage.DONE, Stage.SAFEGUARD), cfg)
+    # not certified: on to the safeguarded path from the fast path's multipliers
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), out,
+                                  prev._replace(stage=out.stage))
+
+
+def safeguard_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
+    """The safeguarded loop from ``prev``'s multipliers, face refinement, Farkas ray:
+    always ``DONE`` (converged, infeasible, or out of iterations)."""
+    insp, sq = _prepare(data, center, cfg)
+    k, n = sq.C.shape
+    if k + (2 * n if cfg.box else 0) == 0:
+        return prev._replace(stage=jnp.asarray(Stage.DONE, jnp.int32))
+    rq = row_view(sq, cfg.box)
+    w0, mh0, ml0 = _to_scaled(sq, prev)
+    res = safeguarded_solve(rq, join_multipliers(w0, mh0, ml0, cfg.box), eps=cfg.eps,
+                            tol=cfg.tol, max_iter=jnp.maximum(cfg.max_iter - prev.iterations, 0))
+    w, mu_hi, mu_lo = split_multipliers(res.w, k, n, cfg.box)
+    return _result(data, insp, sq, res.zt, w, mu_hi, mu_lo, res.err,
+                   prev.iterations + res.iterations, res.converged, res.infeasible, Stage.DONE,
+                   cfg)
+
+

@@ -1,0 +1,282 @@
+"""What the statuses promise, tested where it is hard to keep: loose and tiny rows, extreme
+magnitudes, infeasible and unbounded problems, singular and indefinite Hessians, loose
+tolerances, and the derivatives of unsolved problems."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from prioqp_jax import QPStatus, solve_qp
+from prioqp_jax.qp import default_tol, solve_qp_batch
+from prioqp_jax.qp.problems import dense_family, reference_solve
+
+F32, F64 = jnp.float32, jnp.float64
+_one = jax.jit(solve_qp)
+_vm = jax.jit(jax.vmap(solve_qp))
+
+
+def _box_problem(dtype, loose):
+    """min 1/2 |z|^2 - 1'z s.t. z1 <= 0.5, z2 <= loose: z = (0.5, 1) unless loose < 1."""
+    P = jnp.ones(2, dtype)
+    q = -jnp.ones(2, dtype)
+    G = jnp.eye(2, dtype=dtype)
+    h = jnp.array([0.5, loose], dtype)
+    return P, q, G, h
+
+
+def _all_ways(P, q, G, h, **kw):
+    """solve_qp, vmap(solve_qp) and solve_qp_batch on one problem (batched as 3 copies)."""
+    one = solve_qp(P, q, G, h, **kw)
+    rep = [jnp.broadcast_to(x, (3,) + x.shape) for x in (P, q, G, h)]
+    vm = jax.vmap(lambda P, q, G, h: solve_qp(P, q, G, h, **kw))(*rep)
+    ba = solve_qp_batch(*rep, **kw)
+    return [one] + [jax.tree_util.tree_map(lambda a: a[1], s) for s in (vm, ba)]
+
+
+def _max_for(dtype):
+    return 1e38 if dtype == F32 else 1e300
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_loose_rows_and_bounds_do_not_change_the_answer(dtype):
+    atol = 1e-5 if dtype == F32 else 1e-12
+    for loose in [1e3, 1e6, 1e13, 1e30, _max_for(dtype), np.inf]:
+        for sol in _all_ways(*_box_problem(dtype, loose)):
+            assert int(sol.status) == QPStatus.SOLVED, (loose, sol)
+            np.testing.assert_allclose(sol.z, [0.5, 1.0], atol=atol)
+            assert float(sol.kkt_residual) <= default_tol(dtype)
+        # the same as bounds: ub = (0.5, loose), lb = -loose
+        P, q, _, _ = _box_problem(dtype, loose)
+        sol = _one(P, q, lb=-jnp.array([loose, loose], dtype),
+                   ub=jnp.array([0.5, loose], dtype))
+        assert int(sol.status) == QPStatus.SOLVED
+        np.testing.assert_allclose(sol.z, [0.5, 1.0], atol=atol)
+        np.testing.assert_allclose(sol.y_ub, [0.5, 0.0], atol=atol)
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_tiny_norm_rows_are_constraints_not_padding(dtype):
+    atol = 1e-5 if dtype == F32 else 1e-12
+    P, q, G, h = _box_problem(dtype, 10.0)
+    for tiny in ([1e-20, 1e-30] if dtype == F32 else [1e-20, 1e-160, 1e-300]):
+        Gt, ht = G.at[0].multiply(tiny), h.at[0].multiply(tiny)
+        for sol in _all_ways(P, q, Gt, ht):
+            assert int(sol.status) == QPStatus.SOLVED, (tiny, sol)
+            np.testing.assert_allclose(sol.z, [0.5, 1.0], atol=atol)
+    # exactly zero rows: padding when h >= 0, infeasible (certified by that row) when h < 0
+    Gz = G.at[0].set(0.0)
+    sol = _one(P, q, Gz, h.at[0].set(0.0))
+    assert int(sol.status) == QPStatus.SOLVED
+    np.testing.assert_allclose(sol.z, [1.0, 1.0], atol=atol)
+    sol = _one(P, q, Gz, h.at[0].set(-1e-30))
+    assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE
+    np.testing.assert_allclose(sol.y_ineq, [1.0, 0.0])
+
+
+def _violation(G, h, z):
+    G, h, z = (np.asarray(x, np.float64) for x in (G, h, z))
+    scale = np.maximum(np.abs(h), np.abs(G).max(axis=1) * np.abs(z).max())
+    return np.max(np.maximum(G @ z - h, 0.0) / np.where(scale > 0, scale, 1.0), initial=0.0)
+
+
+def test_extreme_magnitudes_give_an_honest_status():
+    # P = q = 1e308: z = -1 (no constraint active)
+    sol = _one(jnp.full(2, 1e308), jnp.full(2, 1e308), jnp.eye(2), jnp.full(2, 1e308))
+    st = int(sol.status)
+    assert st != QPStatus.SOLVED or np.allclose(sol.z, -1.0, atol=1e-12), sol
+    assert np.isfinite(float(sol.kkt_residual)) or st != QPStatus.SOLVED
+    # the same random problems with the objective scaled by s and the rows by t (the
+    # solution does not change; the multipliers scale by s / t, so where that overflows or
+    # underflows an honest solver cannot say SOLVED)
+    rng = np.random.default_rng(5)
+    batch = dense_family(rng, 40, 5, 8, diagonal=True)
+    for s, t, representable in [(1e160, 1e80, True), (1e-160, 1e-80, True),
+                                (1e150, 1e150, True), (1e-150, 1e-150, True), (1.0, 1e-200, True),
+                                (1e160, 1e-160, False), (1e-160, 1e160, False)]:
+        out = _vm(*(jnp.asarray(x) for x in (batch.P * s, batch.q * s, batch.G * t,
+                                              batch.h * t)))
+        solved = 0
+        for k in range(40):
+            x, ok = reference_solve(batch.P[k], batch.q[k], batch.G[k], batch.h[k])
+            if int(out.status[k]) == QPStatus.SOLVED:
+                solved += 1
+                assert np.isfinite(float(out.kkt_residual[k]))
+                # SOLVED: the caller-unit point is right
+                assert _violation(batch.G[k] * t, batch.h[k] * t, out.z[k]) <= 1e-8
+                np.testing.assert_allclose(out.z[k], x, rtol=1e-6,
+                                           atol=1e-6 * max(1.0, np.abs(x).max()))
+        assert solved == (40 if representable else 0), (s, t, solved)
+
+
+def _check_farkas(G, h, y, A=None, b=None, y_eq=None, lb=None, ub=None, y_lb=None, y_ub=None,
+                  tol=1e-5):
+    """A Farkas certificate, checked in plain NumPy: y >= 0, G'y + A'y_eq + y_ub - y_lb ~ 0,
+    h'y + b'y_eq + ub'y_ub - lb'y_lb < 0."""
+    G, h, y = (np.asarray(x, np.float64) for x in (G, h, y))
+    n = G.shape[1]
+    r = G.T @ y
+    gap = h @ y
+    terms = np.abs(G).T @ np.abs(y)
+    assert np.all(y >= 0)
+    for M, c, w in ((A, b, y_eq),):
+        if M is not None:
+            M, c, w = (np.asarray(x, np.float64) for x in (M, c, w))
+            r, gap, terms = r + M.T @ w, gap + c @ w, terms + np.abs(M).T @ np.abs(w)
+    for bound, w, sign in ((ub, y_ub, 1.0), (lb, y_lb, -1.0)):
+        if bound is not None:
+            w = np.asarray(w, np.float64)
+            assert np.all(w >= 0)
+            bound = np.asarray(bound, np.float64)
+            fin = np.isfinite(bound)
+            assert np.all(w[~fin] == 0)
+            r, gap = r + sign * w, gap + sign * np.where(fin, bound, 0.0) @ w
+            terms = terms + w
+    assert np.max(np.abs(r)) <= tol * max(np.max(terms), 1e-300) * max(n, 1), (r, terms)
+    assert gap < 0, gap
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_infeasible_problems_are_primal_infeasible_with_a_certificate(dtype):
+    # z <= 1 and -z <= -1.01
+    G = jnp.array([[1.0], [-1.0]], dtype)
+    h = jnp.array([1.0, -1.01], dtype)
+    for sol in _all_ways(jnp.ones(1, dtype), jnp.zeros(1, dtype), G, h):
+        assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE, sol
+        _check_farkas(G, h, sol.y_ineq)
+    # bounds that cross, and rows against bounds
+    sol = _one(jnp.ones(2, dtype), jnp.zeros(2, dtype), lb=jnp.array([0.0, 2.0], dtype),
+               ub=jnp.array([1.0, 1.0], dtype))
+    assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE
+    G2 = jnp.array([[1.0, 1.0]], dtype)
+    h2 = jnp.array([-3.0], dtype)
+    lb = jnp.array([-1.0, -1.0], dtype)
+    sol = _one(jnp.ones(2, dtype), jnp.zeros(2, dtype), G2, h2, lb=lb)
+    assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE, sol
+    _check_farkas(G2, h2, sol.y_ineq, lb=lb, ub=np.full(2, np.inf), y_lb=sol.y_lb,
+                  y_ub=sol.y_ub)
+    # random infeasible problems, against DAQP
+    rng = np.random.default_rng(11)
+    batch = dense_family(rng, 200, 6, 10, diagonal=True, feasible=False)
+    out = _vm(*(jnp.asarray(x, dtype) for x in batch[:4]))
+    st = np.asarray(out.status)
+    n_inf = n_det = 0
+    for k in range(200):
+        _, ok = reference_solve(batch.P[k], batch.q[k], batch.G[k], batch.h[k])
+        if ok:
+            assert st[k] != QPStatus.PRIMAL_INFEASIBLE, k
+            continue
+        n_inf += 1
+        assert st[k] != QPStatus.SOLVED, k
+        if st[k] == QPStatus.PRIMAL_INFEASIBLE:
+            n_det += 1
+            _check_farkas(batch.G[k], batch.h[k], out.y_ineq[k])
+    assert n_inf >= 30 and n_det >= 0.9 * n_inf, (n_inf, n_det)
+
+
+def test_a_loose_tol_cannot_make_an_infeasible_point_solved():
+    G = jnp.array([[1.0], [-1.0]])
+    h = jnp.array([1.0, -1.03])
+    for tol in (1e-2, 0.1):
+        sol = solve_qp(jnp.ones(1), jnp.zeros(1), G, h, tol=tol)
+        assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE, (tol, sol)
+
+
+@pytest.mark.parametrize("tol", [0.0, -1e-3, 0.5, float("nan"), float("inf"), "x", 1e-20])
+def test_tol_is_validated(tol):
+    with pytest.raises(ValueError, match="tol"):
+        solve_qp(jnp.ones(2), jnp.zeros(2), jnp.eye(2), jnp.ones(2), tol=tol)
+    with pytest.raises(ValueError, match="tol"):
+        solve_qp_batch(jnp.ones((1, 2)), jnp.zeros((1, 2)), jnp.eye(2)[None], jnp.ones((1, 2)),
+                       tol=tol)
+
+
+def test_gradients_of_problems_that_are_not_solved_are_zero():
+    """solve_qp's docstring: a problem whose status is not SOLVED has zero cotangents, and
+    the batch's other problems keep theirs."""
+    P = jnp.ones((3, 2))
+    q = jnp.array([[1.0, -1.0], [0.5, 0.5], [1.0, 1.0]])
+    G = jnp.array([[[1.0, 1.0], [0.0, 0.0]], [[1.0, 0.0], [-1.0, 0.0]], [[1.0, 1.0], [1.0, -1.0]]])
+    h = jnp.array([[0.5, 1.0], [-1.0, -1.0], [0.2, 0.3]])  # lane 1 infeasible
+
+    def loss(q, h):
+        sol = jax.vmap(solve_qp)(P, q, G, h)
+        return jnp.sum(sol.z ** 2), sol.status
+
+    (gq, gh), status = jax.grad(loss, argnums=(0, 1), has_aux=True)(q, h)
+    assert list(np.asarray(status)) == [0, QPStatus.PRIMAL_INFEASIBLE, 0]
+    assert np.all(np.asarray(gq[1]) == 0) and np.all(np.asarray(gh[1]) == 0)
+    def one(q, h, k):
+        return jnp.sum(solve_qp(P[k], q, G[k], h).z ** 2)
+
+    for k in (0, 2):
+        g1 = jax.grad(one, argnums=(0, 1))(q[k], h[k], k)
+        np.testing.assert_allclose(gq[k], g1[0], atol=1e-12)
+        np.testing.assert_allclose(gh[k], g1[1], atol=1e-12)
+    assert np.any(np.asarray(gq[0]) != 0)
+
+
+def test_positive_semidefinite_hessians_both_methods():
+    # min 1/2 z1^2 + z2 s.t. z2 >= -1, z1 + z2 >= 0.5: on z2 = 0.5 - z1 the cost is
+    # 1/2 z1^2 - z1 + 0.5, so z = (1, -0.5)
+    P = jnp.array([1.0, 0.0])
+    q = jnp.array([0.0, 1.0])
+    G = jnp.array([[0.0, -1.0], [-1.0, -1.0]])
+    h = jnp.array([1.0, -0.5])
+    for method, atol in (("active_set", 1e-9), ("osqp", 1e-3)):
+        sol = solve_qp(P, q, G, h, method=method)
+        assert int(sol.status) == QPStatus.SOLVED, (method, sol)
+        np.testing.assert_allclose(sol.z, [1.0, -0.5], atol=atol)
+        sol = solve_qp(jnp.diag(P), q, G, h, method=method)  # dense and singular
+        assert int(sol.status) == QPStatus.SOLVED, (method, sol)
+        np.testing.assert_allclose(sol.z, [1.0, -0.5], atol=atol)
+    # random rank-deficient dense Hessians, against DAQP on P + 1e-9 I
+    rng = np.random.default_rng(8)
+    for _ in range(10):
+        X = rng.normal(size=(6, 3))
+        Pd = X @ X.T
+        qd = rng.normal(size=6)
+        Gd = np.vstack([np.eye(6), -np.eye(6)])
+        hd = np.ones(12)
+        sol = _one(jnp.asarray(Pd), jnp.asarray(qd), jnp.asarray(Gd), jnp.asarray(hd))
+        x, ok = reference_solve(Pd + 1e-9 * np.eye(6), qd, Gd, hd)
+        assert ok and int(sol.status) == QPStatus.SOLVED, sol
+        f_ours = 0.5 * sol.z @ Pd @ sol.z + qd @ sol.z
+        f_ref = 0.5 * x @ Pd @ x + qd @ x
+        assert f_ours <= f_ref + 1e-7 * max(1.0, abs(f_ref))
+        assert _violation(Gd, hd, sol.z) <= 1e-9
+
+
+def test_indefinite_hessian_is_not_convex():
+    with pytest.raises(ValueError, match="positive semidefinite"):
+        solve_qp(jnp.array([1.0, -1.0]), jnp.zeros(2), jnp.eye(2), jnp.ones(2))
+    sol = _one(jnp.array([1.0, -1.0]), jnp.zeros(2), jnp.eye(2), jnp.ones(2))
+    assert int(sol.status) == QPStatus.NOT_CONVEX
+    sol = _one(jnp.array([[1.0, 2.0], [2.0, 1.0]]), jnp.zeros(2), jnp.eye(2), jnp.ones(2))
+    assert int(sol.status) == QPStatus.NOT_CONVEX
+
+
+def test_an_objective_unbounded_below_is_dual_infeasible():
+    cases = [
+        # z2 free with cost -z2
+        (jnp.array([1.0, 0.0]), jnp.array([0.0, -1.0]), jnp.array([[1.0, 0.0]]),
+         jnp.array([1.0]), None, None),
+        # a linear program whose row leaves a ray open: z1 + z2 <= 1, cost -z1 + z2 ... along
+        # (1, -1) the cost drops by 2 per unit
+        (jnp.zeros(2), jnp.array([-1.0, 1.0]), jnp.array([[1.0, 1.0]]), jnp.array([1.0]),
+         None, None),
+        # bounded below by bounds on z1 only
+        (jnp.array([0.0, 1.0]), jnp.array([-1.0, 0.0]), None, None, jnp.array([0.0, -1.0]),
+         None),
+    ]
+    for P, q, G, h, lb, ub in cases:
+        sol = _one(P, q, G, h, lb=lb, ub=ub)
+        assert int(sol.status) == QPStatus.DUAL_INFEASIBLE, sol
+        d = np.asarray(sol.z)
+        assert np.max(np.abs(d)) == pytest.approx(1.0)
+        assert np.max(np.abs(np.asarray(P) * d)) <= 1e-8
+        assert float(q @ d) < -1e-3
+        if G is not None:
+            assert np.all(np.asarray(G) @ d <= 1e-8)
+        if lb is not None:
+            assert np.all(d[np.isfinite(np.asarray(lb))] >= -1e-8)
