@@ -42,3 +42,29 @@ def positive_int(text: str) -> int:
 def nonneg_int(text: str) -> int:
     """An integer >= 0."""
     return _int_at_least(text, 0, "an integer >= 0", "an integer >= 0")
+
+
+#: Largest PRNG seed: `jax.random.PRNGKey` takes a signed 64-bit integer.
+MAX_SEED = 2**63 - 1
+
+
+def seed(text: str) -> int:
+    """A PRNG seed: an integer in [0, MAX_SEED]."""
+    v = _int_at_least(text, 0, "an integer seed", "a seed >= 0")
+    if v > MAX_SEED:
+        raise argparse.ArgumentTypeError(f"expected a seed <= 2**63 - 1, got {text!r}")
+    return v
+
+
+def output_dir(text: str) -> str:
+    """A directory name results can go to: not empty, not a file, not below a file.
+
+    Whether it can be created and written is checked by each command before it computes
+    (`prioqp_jax.outputs.check_output_dir`).
+    """
+    from prioqp_jax.outputs import output_dir_problem
+
+    problem = output_dir_problem(text)
+    if problem:
+        raise argparse.ArgumentTypeError(problem)
+    return text

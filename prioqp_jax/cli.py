@@ -3,17 +3,18 @@
     prioqp hexagon --out DIR          the paper's Fig. 2 experiment (JSON + two PNGs)
     prioqp <command> --help           every command's options
 
-Bad arguments exit with status 2 and a one-line message on stderr.
+Bad arguments exit with status 2 and a one-line message on stderr, before any work starts.
+Result files are written all or nothing (`prioqp_jax.outputs`): a failure while writing
+them exits with status 1, Ctrl-C with 130, and either leaves the previous files as they were.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
-from pathlib import Path
 
+from prioqp_jax.argtypes import output_dir as _output_dir
 from prioqp_jax.argtypes import positive_float as _positive_float
 from prioqp_jax.argtypes import positive_int as _positive_int
 from prioqp_jax.argtypes import unit_interval as _unit_interval
@@ -30,14 +31,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"prioqp: error: {message}\n")
 
 
-def _write_json(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(data, f)
-
-
 def _cmd_hexagon(args) -> int:
     from prioqp_jax import plotting
+    from prioqp_jax.outputs import check_output_dir, output_set
     from prioqp_jax.scenarios import HexagonSettings, run_hexagon
 
     settings = HexagonSettings(
@@ -50,16 +46,16 @@ def _cmd_hexagon(args) -> int:
         safety_radius=args.safety_radius,
         robot=args.robot,
     )
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(args.out)
     extras = "" if settings.safety_radius is None else f", safety radius {settings.safety_radius}"
     print(f"hexagon: {settings.num_steps} steps of dt={settings.dt} s "
           f"({settings.value_functions} value functions, {settings.robot} robots{extras}) ...",
           flush=True)
     result = run_hexagon(settings)
-    _write_json(out / "hexagon.json", result)
-    plotting.hexagon_snapshots(result, out / "hexagon_snapshots.png")
-    plotting.value_curves(result, out / "hexagon_values.png")
+    with output_set() as outs:
+        outs.write_json(out / "hexagon.json", result)
+        plotting.hexagon_snapshots(result, outs.path(out / "hexagon_snapshots.png"))
+        plotting.value_curves(result, outs.path(out / "hexagon_values.png"))
     print(f"compiled in {result['compile_s']:.1f} s, simulated in {result['wall_s']:.1f} s; "
           f"failed QP steps: {result['failed_steps']}")
     for ph in result["phases"]:
@@ -95,7 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
             "DIR/hexagon.json, DIR/hexagon_snapshots.png and DIR/hexagon_values.png."
         ),
     )
-    hx.add_argument("--out", required=True, help="output directory (created if missing)")
+    hx.add_argument("--out", required=True, type=_output_dir,
+                    help="output directory (created if missing)")
     hx.add_argument("--value-functions", choices=("learned", "analytic"), default=None,
                     help="task value functions: the shipped learned networks or the "
                          "analytic E(x), ||x_j - g||^2 (default: learned when shipped)")
@@ -142,6 +139,8 @@ def main(argv=None) -> int:
 
     import jax
 
+    from prioqp_jax.outputs import OutputWriteError
+
     # The experiments run in float64. A scoped switch, not global config: importing or
     # calling main() leaves the caller's JAX settings as they were.
     try:
@@ -150,6 +149,14 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"prioqp: error: {e}", file=sys.stderr)
         return 2
+    except OutputWriteError as e:
+        # every command writes through prioqp_jax.outputs: the previous files are intact
+        print(f"prioqp: error: {e} (no result file was replaced)", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("prioqp: interrupted (result files are all new or all as they were)",
+              file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

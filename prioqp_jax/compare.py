@@ -19,10 +19,8 @@ deepest stack). Rollout wall times (whole 45 s closed loop, warm-started) are re
 
 from __future__ import annotations
 
-import json
 import platform
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -234,6 +232,7 @@ def markdown_table(result: dict) -> str:
 
 def _cmd_compare(args) -> int:
     from prioqp_jax import plotting
+    from prioqp_jax.outputs import check_output_dir, output_set
 
     settings = HexagonSettings(
         value_functions=args.value_functions, l=args.l, kappa=args.kappa, dt=args.dt,
@@ -242,16 +241,15 @@ def _cmd_compare(args) -> int:
     )
     if args.timing_states < 1 or args.repeats < 1:
         raise ValueError("--timing-states and --repeats must be >= 1")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_dir(args.out)
     print(f"compare: hexagon ({settings.num_steps} steps, {settings.robot}) under "
           f"{', '.join(SCHEMES)} ...", flush=True)
     result = run_compare(settings, timing_states=args.timing_states, repeats=args.repeats)
-    with open(out / "compare.json", "w") as f:
-        json.dump(result, f)
     table = markdown_table(result)
-    (out / "compare.md").write_text(table)
-    plotting.compare_errors(result, out / "compare.png")
+    with output_set() as outs:
+        outs.write_json(out / "compare.json", result)
+        outs.write_text(out / "compare.md", table)
+        plotting.compare_errors(result, outs.path(out / "compare.png"))
     print(table)
     print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}, {out / 'compare.png'}")
     return 0
@@ -259,6 +257,7 @@ def _cmd_compare(args) -> int:
 
 def add_subcommands(subparsers) -> None:
     """Register `prioqp compare` (called by `prioqp_jax.cli`)."""
+    from prioqp_jax.argtypes import output_dir as _output_dir
     from prioqp_jax.argtypes import positive_float as _positive_float
     from prioqp_jax.argtypes import positive_int as _positive_int
     from prioqp_jax.argtypes import unit_interval as _unit_interval
@@ -273,7 +272,8 @@ def add_subcommands(subparsers) -> None:
             "time to converge, QP time per step) and DIR/compare.png."
         ),
     )
-    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument("--out", required=True, type=_output_dir,
+                   help="output directory (created if missing)")
     p.add_argument("--value-functions", choices=("learned", "analytic"), default=None,
                    help="task value functions (default: learned when shipped)")
     p.add_argument("--l", type=_unit_interval, default=1e-3, help="slack ratio l (default 1e-3)")

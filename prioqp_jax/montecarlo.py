@@ -30,7 +30,6 @@ lower tasks move along its level set, so K J settles near, not exactly at, 0.
 from __future__ import annotations
 
 import itertools
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -424,32 +423,32 @@ def summary_lines(result: dict) -> list[str]:
 
 
 def _cmd_montecarlo(args) -> int:
-    settings = MonteCarloSettings(
-        teams=args.teams, mode=args.mode, value_functions=args.value_functions,
+    from prioqp_jax.outputs import check_output_dir, output_set
+
+    modes = MODES if args.mode == "both" else (args.mode,)
+    # one settings object per mode, all validated before anything runs
+    runs = [MonteCarloSettings(
+        teams=args.teams, mode=mode, value_functions=args.value_functions,
         dt=args.dt, num_steps=args.steps, chunk=args.chunk, tolerance=args.tolerance,
         seed=args.seed, dtype=args.dtype, qp_tol=args.qp_tol,
-    )
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    modes = MODES if args.mode == "both" else (args.mode,)
-    written = []
-    for mode in modes:
-        s = MonteCarloSettings(**{**asdict(settings), "mode": mode})
-        result = run_montecarlo(s, progress=not args.no_progress)
-        name = "montecarlo.json" if mode == "realizable" else "montecarlo_unrealizable.json"
-        with open(out / name, "w") as f:
-            json.dump(result, f)
-        fig = out / name.replace(".json", "_hist.png")
-        histogram_figure(result, fig)
-        written += [out / name, fig]
-        for line in summary_lines(result):
-            print(line)
-    print("wrote " + ", ".join(str(p) for p in written))
+    ) for mode in modes]
+    out = check_output_dir(args.out)
+    with output_set() as outs:  # with --mode both: both studies' files, or none
+        for s in runs:
+            result = run_montecarlo(s, progress=not args.no_progress)
+            name = ("montecarlo.json" if s.mode == "realizable"
+                    else "montecarlo_unrealizable.json")
+            outs.write_json(out / name, result)
+            histogram_figure(result, outs.path(out / name.replace(".json", "_hist.png")))
+            for line in summary_lines(result):
+                print(line, flush=True)
+    print("wrote " + ", ".join(str(p) for p in outs.targets))
     return 0
 
 
 def add_subcommands(subparsers) -> None:
     """Register `prioqp montecarlo` on the CLI's subparsers."""
+    from prioqp_jax.argtypes import output_dir as _output_dir
     from prioqp_jax.argtypes import positive_float as _positive_float
     from prioqp_jax.argtypes import positive_int as _positive_int
     from prioqp_jax.argtypes import unit_interval as _unit_interval
@@ -466,7 +465,8 @@ def add_subcommands(subparsers) -> None:
     )
     p.add_argument("--teams", type=_positive_int, default=10_000,
                    help="number of random teams (default 10000)")
-    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument("--out", required=True, type=_output_dir,
+                   help="output directory (created if missing)")
     p.add_argument("--mode", choices=(*MODES, "both"), default="realizable",
                    help="realizable stacks, unrealizable stacks, or both (default realizable)")
     p.add_argument("--value-functions", choices=("learned", "analytic"), default="learned",

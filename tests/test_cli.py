@@ -99,3 +99,226 @@ def test_safety_radius_too_large_is_a_one_line_error(capsys, tmp_path):
     err = capsys.readouterr().err.strip().splitlines()
     assert all(e.startswith("prioqp: error:") for e in err) and "safety_radius" in err[-1]
     assert "compare" in build_parser().format_help()
+
+
+# --------------------------------------------------------------------------- result sets
+# Each command's computation is replaced by a canned result (the property is about the
+# files, not the numbers); a writer that fails after other files of the run were produced
+# must leave the previous result set byte for byte and no temporary behind.
+
+
+def _previous_set(directory, names):
+    directory.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        (directory / name).write_bytes(f"previous {name}".encode())
+    return {name: (directory / name).read_bytes() for name in names}
+
+
+def _assert_unchanged(directory, before):
+    assert sorted(p.name for p in directory.iterdir()) == sorted(before)
+    for name, data in before.items():
+        assert (directory / name).read_bytes() == data, name
+
+
+def _fake_hexagon_result(settings):
+    import numpy as np
+
+    from prioqp_jax.scenarios import HEXAGON_GOALS, HEXAGON_STACKS, HEXAGON_X0, TASK_NAMES
+    from prioqp_jax.tasks import hexagon_weights
+
+    t = [0.0, 15.0, 30.0, 45.0]
+    return {
+        "t": t, "positions": [HEXAGON_X0.tolist()] * 4, "goals": HEXAGON_GOALS.tolist(),
+        "J": np.ones((4, 4)).tolist(), "W": hexagon_weights().tolist(),
+        "switch_times": [15.0, 30.0], "task_names": list(TASK_NAMES),
+        "stacks": [{"start": s, "levels": [list(v) for v in lv]} for s, lv in HEXAGON_STACKS],
+        "phases": [{"phase": k + 1, "t": t[k + 1], "worst_edge_error": 0.0,
+                    "goal_distance": [0.0] * 3} for k in range(3)],
+        "compile_s": 0.0, "wall_s": 0.0, "failed_steps": 0, "min_pair_distance": 1.0,
+    }
+
+
+def _raise(error):
+    def writer(*args, **kwargs):
+        raise error
+    return writer
+
+
+@pytest.mark.parametrize(
+    "failing, error, code",
+    [("value_curves", OSError(28, "No space left on device"), 1),
+     ("hexagon_snapshots", KeyboardInterrupt(), 130)],
+)
+def test_hexagon_failure_after_the_json_keeps_the_previous_results(
+    tmp_path, monkeypatch, capsys, failing, error, code
+):
+    from prioqp_jax import plotting, scenarios
+
+    before = _previous_set(tmp_path, ["hexagon.json", "hexagon_snapshots.png",
+                                      "hexagon_values.png"])
+    monkeypatch.setattr(scenarios, "run_hexagon", _fake_hexagon_result)
+    monkeypatch.setattr(plotting, failing, _raise(error))
+    assert main(["hexagon", "--out", str(tmp_path), "--value-functions", "analytic"]) == code
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("prioqp:") and "\n" not in err
+    _assert_unchanged(tmp_path, before)
+
+
+def test_hexagon_success_replaces_the_whole_set(tmp_path, monkeypatch):
+    from prioqp_jax import scenarios
+
+    before = _previous_set(tmp_path, ["hexagon.json", "hexagon_snapshots.png",
+                                      "hexagon_values.png"])
+    monkeypatch.setattr(scenarios, "run_hexagon", _fake_hexagon_result)
+    assert main(["hexagon", "--out", str(tmp_path), "--value-functions", "analytic"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before)
+    assert json.loads((tmp_path / "hexagon.json").read_text())["t"][-1] == 45.0
+    for name in before:
+        assert (tmp_path / name).read_bytes() != before[name]
+
+
+def test_compare_failure_after_the_json_keeps_the_previous_results(tmp_path, monkeypatch):
+    from prioqp_jax import compare, plotting
+
+    def fake_compare(settings, **kwargs):
+        phase = {"final_error": [0.1] * 4, "time_to_converge": [None, 1.0, 2.0, 3.0],
+                 "qp_time_per_step_us": 1.0}
+        scheme = {"phases": [phase] * 3, "failed_steps": 0, "max_qp_iterations": 1,
+                  "rollout_wall_s": 0.0, "compile_s": 0.0, "t": [0.0], "errors": [[0.1] * 4]}
+        return {"tol": 0.05, "schemes": {"k-matrix": scheme},
+                "phases": [{"phase": k + 1, "start": 15.0 * k, "end": 15.0 * (k + 1),
+                            "levels": [[0], [1, 2, 3]]} for k in range(3)]}
+
+    before = _previous_set(tmp_path, ["compare.json", "compare.md", "compare.png"])
+    monkeypatch.setattr(compare, "run_compare", fake_compare)
+    monkeypatch.setattr(plotting, "compare_errors", _raise(OSError(28, "disk full")))
+    assert main(["compare", "--out", str(tmp_path), "--value-functions", "analytic"]) == 1
+    _assert_unchanged(tmp_path, before)
+
+
+def _fake_montecarlo_result(settings, **kwargs):
+    q = {50: 0.0, 90: 0.0, 99: 0.0, 100: 0.0}
+    return {"settings": {"mode": settings.mode, "horizon_s": 1.0}, "final_KJ_norm": [0.0],
+            "KJ_ratio": [1e-3], "top_level_error": [1e-3], "tolerance": 1e-2,
+            "converged_fraction": 1.0, "failed_steps": 0, "compile_s": 0.0, "wall_s": 1.0,
+            "team_steps_per_s": 1.0, "KJ_ratio_quantiles": q, "top_level_error_quantiles": q}
+
+
+def test_montecarlo_both_writes_both_studies_or_neither(tmp_path, monkeypatch):
+    from prioqp_jax import montecarlo
+
+    names = ["montecarlo.json", "montecarlo_hist.png", "montecarlo_unrealizable.json",
+             "montecarlo_unrealizable_hist.png"]
+    before = _previous_set(tmp_path, names)
+    monkeypatch.setattr(montecarlo, "run_montecarlo", _fake_montecarlo_result)
+    real_figure, calls = montecarlo.histogram_figure, []
+
+    def second_figure_fails(result, path):
+        calls.append(path)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        real_figure(result, path)
+
+    monkeypatch.setattr(montecarlo, "histogram_figure", second_figure_fails)
+    argv = ["montecarlo", "--out", str(tmp_path), "--mode", "both", "--no-progress"]
+    assert main(argv) == 130
+    _assert_unchanged(tmp_path, before)
+    monkeypatch.setattr(montecarlo, "histogram_figure", real_figure)
+    assert main(argv) == 0  # --mode both, as --help offers it
+    for name in names:
+        assert (tmp_path / name).read_bytes() != before[name]
+    modes = [json.loads((tmp_path / n).read_text())["settings"]["mode"] for n in names[::2]]
+    assert modes == ["realizable", "unrealizable"]
+
+
+def _fake_training(monkeypatch):
+    import jax
+
+    from prioqp_jax.learning import experiments
+    from prioqp_jax.learning.fvi import FVIResult
+
+    def train_setup(su, progress=True, snapshot_at=()):
+        d = experiments._input_dim(su)
+        params = jax.jit(lambda key: su.net.init(key, d))(jax.random.PRNGKey(0))
+        history = {"loss": [1.0], "residual": [1.0]}
+        return FVIResult(params, history, {e: params for e in snapshot_at}, 0.1,
+                         {"median": 1.0, "mean": 1.0, "rms": 1.0})
+
+    monkeypatch.setattr(experiments, "train_setup", train_setup)
+    monkeypatch.setattr(experiments, "evaluate", lambda su, params: {})
+    return experiments
+
+
+def test_train_all_failure_in_the_last_task_keeps_every_previous_file(tmp_path, monkeypatch):
+    experiments = _fake_training(monkeypatch)
+    names = [f"{t}{ext}" for t in ("double-integrator", "go-to-goal", "formation")
+             for ext in (".msgpack", ".json", "_training.png")] + ["train_summary.json"]
+    before = _previous_set(tmp_path, names)
+    real_plot, calls = experiments.plot_training, []
+
+    def third_plot_fails(history, path, title):
+        calls.append(path)
+        if len(calls) == 3:
+            raise OSError(28, "No space left on device")
+        real_plot(history, path, title)
+
+    monkeypatch.setattr(experiments, "plot_training", third_plot_fails)
+    assert main(["train", "all", "--out", str(tmp_path), "--quiet"]) == 1
+    assert len(calls) == 3  # two tasks' checkpoints were written before the failure
+    _assert_unchanged(tmp_path, before)
+
+
+def test_double_integrator_failure_in_a_figure_keeps_the_previous_json(tmp_path, monkeypatch):
+    experiments = _fake_training(monkeypatch)
+    before = _previous_set(tmp_path, ["double_integrator.json", "double_integrator.png",
+                                      "double_integrator_training.png"])
+    monkeypatch.setattr(experiments, "plot_training", _raise(OSError(28, "disk full")))
+    argv = ["double-integrator", "--out", str(tmp_path), "--epochs", "1", "--quiet"]
+    assert main(argv) == 1
+    _assert_unchanged(tmp_path, before)
+
+
+COMMANDS = {  # each subcommand with valid options that would otherwise start computing
+    "hexagon": ["hexagon", "--value-functions", "analytic"],
+    "compare": ["compare", "--value-functions", "analytic"],
+    "montecarlo": ["montecarlo", "--no-progress"],
+    "train": ["train", "go-to-goal", "--quiet"],
+    "double-integrator": ["double-integrator", "--quiet"],
+}
+
+
+@pytest.fixture
+def no_computation(monkeypatch):
+    """Make every command's computation fail loudly: a bad argument must stop before it."""
+    from prioqp_jax import compare, montecarlo, scenarios
+    from prioqp_jax.learning import experiments
+
+    def computed(*args, **kwargs):
+        raise AssertionError("the computation started")
+
+    for module, name in [(scenarios, "run_hexagon"), (compare, "run_compare"),
+                         (montecarlo, "run_montecarlo"), (experiments, "train_setup")]:
+        monkeypatch.setattr(module, name, computed)
+
+
+def test_every_subcommand_is_covered():
+    names = set(build_parser()._subparsers._group_actions[0].choices)
+    assert names == set(COMMANDS)
+
+
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+@pytest.mark.parametrize("where", ["empty", "file", "below a file", "unwritable"])
+def test_bad_out_is_refused_before_any_work(command, where, tmp_path, capsys,
+                                             no_computation):
+    (tmp_path / "file").write_text("x")
+    out = {"empty": "", "file": str(tmp_path / "file"),
+           "below a file": str(tmp_path / "file" / "sub"),
+           "unwritable": "/proc/prioqp-test/out"}[where]
+    try:
+        code = main([*COMMANDS[command], "--out", out])
+    except SystemExit as e:
+        code = e.code
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("prioqp: error:") and "\n" not in err and "--out" in err
+    assert (tmp_path / "file").read_text() == "x"

@@ -100,6 +100,7 @@ def test_cli_bad_arguments(tmp_path, capsys):
     assert e.value.code != 0
     f = tmp_path / "file"
     f.write_text("x")
-    args = p.parse_args(["double-integrator", "--out", str(f)])
-    with pytest.raises(ValueError, match="not a directory"):
-        args.func(args)
+    with pytest.raises(SystemExit) as e:
+        p.parse_args(["double-integrator", "--out", str(f)])
+    assert e.value.code == 2
+    assert "not a directory" in capsys.readouterr().err

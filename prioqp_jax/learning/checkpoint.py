@@ -35,6 +35,7 @@ from prioqp_jax.learning.networks import (
     StateFeatures,
     ValueNetwork,
 )
+from prioqp_jax.outputs import output_set
 
 MAGIC = "prioqp-value-network"
 FORMAT_VERSION = 1
@@ -118,8 +119,12 @@ def save_checkpoint(
     cost: dict | None = None,
     metrics: dict | None = None,
     sidecar: bool = True,
+    outputs=None,
 ) -> Path:
     """Write a checkpoint (and, if `sidecar`, a readable ``.json`` copy of its header).
+
+    Both files are written to temporaries and renamed into place together
+    (`prioqp_jax.outputs`), so an existing checkpoint is replaced whole or not at all.
 
     Args:
         path: target file; ".msgpack" is appended when missing.
@@ -128,6 +133,9 @@ def save_checkpoint(
         task: task name (checked by loaders that expect a given task).
         input_dim: feature size d the parameters were initialised with.
         fvi, cost, metrics: JSON-able dicts stored in the header.
+        sidecar: also write the header as ``.json`` next to the checkpoint.
+        outputs: an enclosing `prioqp_jax.outputs.OutputSet` to join (its owner commits
+            it, e.g. with a run's other files); None writes these files on their own.
     Returns:
         the path written.
     """
@@ -153,10 +161,10 @@ def save_checkpoint(
     blob = serialization.msgpack_serialize(
         {"magic": MAGIC, "header": header_text, "payload": payload}
     )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(blob)
-    if sidecar:
-        path.with_suffix(".json").write_text(header_text + "\n")
+    with output_set(outputs) as outs:
+        outs.write_bytes(path, blob)
+        if sidecar:
+            outs.write_text(path.with_suffix(".json"), header_text + "\n")
     return path
 
 

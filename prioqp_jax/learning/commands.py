@@ -6,55 +6,48 @@ arguments; cli.main turns that into ``prioqp: error: ...`` and exit status 2.
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
-from prioqp_jax.argtypes import nonneg_int as _nonneg_int
+from prioqp_jax.argtypes import output_dir as _output_dir
 from prioqp_jax.argtypes import positive_int as _positive_int
+from prioqp_jax.argtypes import seed as _seed
 from prioqp_jax.learning.problems import TASK_NAMES
-
-
-def _out_dir(path: str) -> Path:
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {path!r} exists and is not a directory")
-    return out
+from prioqp_jax.outputs import check_output_dir, output_set
 
 
 def _cmd_train(args) -> int:
-    from prioqp_jax.learning.experiments import train_task
+    from prioqp_jax.learning.experiments import configure, train_task
 
-    out = _out_dir(args.out)
     names = TASK_NAMES if args.task == "all" else (args.task,)
+    fvi_kw = {"batch_size": args.batch_size} if args.batch_size else {}
+    for name in names:  # every task's settings checked before the first one trains
+        configure(name, args.seed, args.epochs, **fvi_kw)
+    out = check_output_dir(args.out)
     summaries = {}
-    for name in names:
-        s = train_task(
-            name,
-            out,
-            seed=args.seed,
-            iterations=args.epochs,
-            progress=not args.quiet,
-            **({"batch_size": args.batch_size} if args.batch_size else {}),
-        )
-        summaries[name] = s
-        ev = s["evaluation"]
-        extra = ", ".join(f"{k}={v:.4g}" for k, v in ev.items() if isinstance(v, float))
-        print(
-            f"{name}: {s['wall_time_s']:.1f} s, final Bellman residual (median rel) "
-            f"{s['final_bellman_residual']['median']:.3g}; {extra} -> {s['checkpoint']}",
-            flush=True,
-        )
-    if len(names) > 1:
-        total = sum(s["wall_time_s"] for s in summaries.values())
-        print(f"total training time: {total:.1f} s", flush=True)
-    (out / "train_summary.json").write_text(json.dumps(summaries, indent=1))
+    # one result set: with `train all`, the files of every task (and the summary) are
+    # written together at the end, or none is
+    with output_set() as outs:
+        for name in names:
+            s = train_task(name, out, seed=args.seed, iterations=args.epochs,
+                           progress=not args.quiet, outputs=outs, **fvi_kw)
+            summaries[name] = s
+            ev = s["evaluation"]
+            extra = ", ".join(f"{k}={v:.4g}" for k, v in ev.items() if isinstance(v, float))
+            print(
+                f"{name}: {s['wall_time_s']:.1f} s, final Bellman residual (median rel) "
+                f"{s['final_bellman_residual']['median']:.3g}; {extra} -> {s['checkpoint']}",
+                flush=True,
+            )
+        if len(names) > 1:
+            total = sum(s["wall_time_s"] for s in summaries.values())
+            print(f"total training time: {total:.1f} s", flush=True)
+        outs.write_json(out / "train_summary.json", summaries, indent=1)
     return 0
 
 
 def _cmd_double_integrator(args) -> int:
-    from prioqp_jax.learning.experiments import run_double_integrator
+    from prioqp_jax.learning.experiments import configure, run_double_integrator
 
-    out = _out_dir(args.out)
+    configure("double-integrator", args.seed, args.epochs)
+    out = check_output_dir(args.out)
     r = run_double_integrator(out, seed=args.seed, iterations=args.epochs, progress=not args.quiet)
     m = r["metrics"]
     rl = ", ".join(f"{k}: {v:.3g}" for k, v in m["rl_policy_u_error_rel"].items() if v is not None)
@@ -86,8 +79,9 @@ def add_subcommands(subparsers) -> None:
         ),
     )
     tr.add_argument("task", choices=(*TASK_NAMES, "all"), help="which task to train")
-    tr.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    tr.add_argument("--seed", type=_nonneg_int, default=0, help="PRNG seed (default 0)")
+    tr.add_argument("--out", required=True, metavar="DIR", type=_output_dir,
+                    help="output directory (created if missing)")
+    tr.add_argument("--seed", type=_seed, default=0, help="PRNG seed (default 0)")
     tr.add_argument(
         "--epochs",
         type=_positive_int,
@@ -108,8 +102,9 @@ def add_subcommands(subparsers) -> None:
             "DIR/double_integrator.json and DIR/double_integrator.png."
         ),
     )
-    di.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    di.add_argument("--seed", type=_nonneg_int, default=0, help="PRNG seed (default 0)")
+    di.add_argument("--out", required=True, metavar="DIR", type=_output_dir,
+                    help="output directory (created if missing)")
+    di.add_argument("--seed", type=_seed, default=0, help="PRNG seed (default 0)")
     di.add_argument(
         "--epochs", type=_positive_int, default=None, help="FVI iterations (default 40)"
     )

@@ -19,7 +19,6 @@ sigma = ||L_f1 J||^2 / 2 - L_f0 J).
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -37,6 +36,7 @@ from prioqp_jax.learning.problems import (
     setup_for,
 )
 from prioqp_jax.lqr import double_integrator_lqr
+from prioqp_jax.outputs import output_set
 
 Array = jnp.ndarray
 
@@ -246,16 +246,19 @@ def train_task(
     seed: int | None = None,
     iterations: int | None = None,
     progress: bool = True,
+    outputs=None,
     **fvi_kw,
 ) -> dict:
     """Train one paper task, evaluate it, and write checkpoint + header JSON + plot.
+
+    The three files are written all or nothing (`prioqp_jax.outputs`); pass `outputs` (an
+    `OutputSet`) to make them part of a larger result set that its owner commits.
 
     Returns:
         summary dict: task, files, wall_time_s, final_bellman_residual, evaluation.
     """
     su = configure(name, seed, iterations, **fvi_kw)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     res = train_setup(su, progress=progress)
     evaluation = evaluate(su, res.params)
     metrics = {
@@ -265,17 +268,19 @@ def train_task(
         "evaluation": evaluation,
         "history": {k: v for k, v in res.history.items()},
     }
-    ckpt = save_checkpoint(
-        out / f"{name}.msgpack",
-        su.net,
-        res.params,
-        task=name,
-        input_dim=_input_dim(su),
-        fvi=su.fvi.to_dict(),
-        cost=su.cost,
-        metrics=metrics,
-    )
-    plot_training(res.history, out / f"{name}_training.png", f"FVI: {name}")
+    with output_set(outputs) as outs:
+        ckpt = save_checkpoint(
+            out / f"{name}.msgpack",
+            su.net,
+            res.params,
+            task=name,
+            input_dim=_input_dim(su),
+            fvi=su.fvi.to_dict(),
+            cost=su.cost,
+            metrics=metrics,
+            outputs=outs,
+        )
+        plot_training(res.history, outs.path(out / f"{name}_training.png"), f"FVI: {name}")
     return {
         "task": name,
         "checkpoint": str(ckpt),
@@ -307,6 +312,7 @@ def run_double_integrator(
     dt: float = 0.01,
     progress: bool = True,
     plot: bool = True,
+    outputs=None,
     **fvi_kw,
 ) -> dict:
     """Appendix A (Fig. 3): LQR vs min-norm (V = x'Px, V = learned J) vs the greedy policy.
@@ -315,7 +321,9 @@ def run_double_integrator(
     `record_epochs`; `fvi_kw` override FVIConfig fields), simulates every controller
     from x0 with RK4 (step dt), and writes
     ``double_integrator.json`` (keys t, lqr, min_norm_exact, min_norm_learned, rl_policy,
-    metrics, ...) and ``double_integrator.png`` to out_dir.
+    metrics, ...), ``double_integrator.png`` and ``double_integrator_training.png`` to
+    out_dir, all or nothing (`prioqp_jax.outputs`; pass `outputs`, an `OutputSet`, to add
+    them to a larger result set that its owner commits).
 
     Returns:
         the JSON dict.
@@ -400,11 +408,12 @@ def run_double_integrator(
         "fvi": su.fvi.to_dict(),
     }
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "double_integrator.json").write_text(json.dumps(result))
-    if plot:
-        plot_double_integrator(result, out / "double_integrator.png")
-        plot_training(res.history, out / "double_integrator_training.png", "FVI: double integrator")
+    with output_set(outputs) as outs:
+        outs.write_json(out / "double_integrator.json", result)
+        if plot:
+            plot_double_integrator(result, outs.path(out / "double_integrator.png"))
+            plot_training(res.history, outs.path(out / "double_integrator_training.png"),
+                          "FVI: double integrator")
     return result
 
 
@@ -449,8 +458,13 @@ def plot_double_integrator(result: dict, path):
 
 
 def train_all(out_dir, seed: int = 0, progress: bool = True) -> dict:
-    """Train every paper task into out_dir; returns {name: summary} with a total time."""
+    """Train every paper task into out_dir; returns {name: summary} with a total time.
+
+    The files of all tasks are written together at the end, all or nothing.
+    """
     t0 = time.perf_counter()
-    out = {name: train_task(name, out_dir, seed=seed, progress=progress) for name in TASK_NAMES}
+    with output_set() as outs:
+        out = {name: train_task(name, out_dir, seed=seed, progress=progress, outputs=outs)
+               for name in TASK_NAMES}
     out["total_wall_time_s"] = time.perf_counter() - t0
     return out
