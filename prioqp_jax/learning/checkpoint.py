@@ -1,24 +1,34 @@
 """Checkpoints of trained value networks: msgpack payload + JSON header, validated on load.
 
-File layout (one ``.msgpack`` file, written with flax.serialization):
+File layout (format version 2; one ``.msgpack`` file, written with flax.serialization):
 
     {"magic":   "prioqp-value-network",
-     "header":  <JSON text: format_version, task, network, features, fvi, cost, metrics,
-                 param_dtype, payload_sha256>,
-     "payload": <msgpack bytes of the flax parameter state dict>}
+     "header":  <canonical JSON text: format_version, task, network, features, input_dim,
+                 param_dtype, fvi, cost, metrics>,
+     "payload": <msgpack bytes of the flax parameter state dict>,
+     "sha256":  <hex SHA-256 of the UTF-8 header text, one NUL byte, and the payload>}
+
+The checksum covers the whole header as well as the weights: the header carries numbers
+the tasks use (the cost's state weight is q's factor), so a flipped bit there must not load
+any more than one in the weights. "Canonical" is ``json.dumps(header, indent=1,
+sort_keys=True)``; the text is re-serialised on load and must match, so one header has one
+text and one checksum.
 
 Loading checks, in order: the bytes parse as msgpack; the magic string; the header parses
-as JSON; the format version is one this code reads; the SHA-256 of the payload matches the
-header (bit flips in the weights are caught, not silently used); the payload parses; and
-its tree structure, shapes and dtypes equal those of a freshly initialised network built
-from the header's configuration. Every failure is a `ValueError` naming the file and what
-is wrong. A human-readable copy of the header is also written next to it as ``.json``.
+as a JSON object; its format version is 2 (version 1 files, whose checksum covered only the
+payload, are refused with a message saying so); the checksum; the canonical form; every
+header field's type and range (`validate_header`); the task; the payload parses; and its
+tree structure, shapes, dtypes and finiteness equal those of a freshly initialised network
+built from the header's configuration. Every failure is a `ValueError` naming the file and
+the field or check that failed. A human-readable copy of the header is also written next to
+it as ``.json``.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +39,7 @@ import numpy as np
 from flax import serialization
 
 from prioqp_jax.learning.networks import (
+    HEADS,
     EdgeFeatures,
     NetworkConfig,
     RadialFeatures,
@@ -38,7 +49,8 @@ from prioqp_jax.learning.networks import (
 from prioqp_jax.outputs import output_set
 
 MAGIC = "prioqp-value-network"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+PARAM_DTYPES = ("float32", "float64")
 
 
 @dataclass(frozen=True)
@@ -155,17 +167,148 @@ def save_checkpoint(
         "fvi": _jsonable(fvi or {}),
         "cost": _jsonable(cost or {}),
         "metrics": _jsonable(metrics or {}),
-        "payload_sha256": hashlib.sha256(payload).hexdigest(),
     }
-    header_text = json.dumps(header, indent=1, sort_keys=True)
+    validate_header(header, f"checkpoint {path}")
+    header_text = canonical_header_text(header)
     blob = serialization.msgpack_serialize(
-        {"magic": MAGIC, "header": header_text, "payload": payload}
+        {"magic": MAGIC, "header": header_text, "payload": payload,
+         "sha256": checksum(header_text, payload)}
     )
     with output_set(outputs) as outs:
         outs.write_bytes(path, blob)
         if sidecar:
             outs.write_text(path.with_suffix(".json"), header_text + "\n")
     return path
+
+
+def canonical_header_text(header: dict) -> str:
+    """The one JSON text of a header that the checksum covers (sorted keys, indent 1)."""
+    return json.dumps(header, indent=1, sort_keys=True)
+
+
+def checksum(header_text: str, payload: bytes) -> str:
+    """Hex SHA-256 of the UTF-8 header text, a NUL byte, and the payload.
+
+    JSON text never holds a raw NUL (json escapes control characters), so the separator
+    fixes where the header ends and the payload begins.
+    """
+    return hashlib.sha256(header_text.encode("utf-8") + b"\0" + payload).hexdigest()
+
+
+# --------------------------------------------------------------------------- header fields
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _integer(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check(ok: bool, where: str, field: str, need: str, value) -> None:
+    if not ok:
+        shown = repr(value)
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        raise ValueError(f"{where}: header field {field!r} must be {need}, got {shown}")
+
+
+def _check_keys(d, where: str, field: str, required: set, optional: frozenset = frozenset()):
+    _check(isinstance(d, dict), where, field, "a JSON object", d)
+    missing = sorted(required - set(d))
+    if missing:
+        raise ValueError(f"{where}: header field {field!r} lacks {missing[0]!r}")
+    unknown = sorted(set(d) - required - optional)
+    if unknown:
+        raise ValueError(f"{where}: header field {field!r} has an unknown entry {unknown[0]!r}")
+
+
+def _check_matrix(v, where: str, field: str, nonneg: bool = False) -> None:
+    ok = (isinstance(v, list) and len(v) > 0
+          and all(isinstance(r, list) and len(r) == len(v) for r in v)
+          and all(_number(a) and (a >= 0 or not nonneg) for r in v for a in r))
+    _check(ok, where, field, f"a square matrix of finite{' non-negative' if nonneg else ''} "
+           "numbers", v)
+
+
+_HEADER_FIELDS = {"format_version", "task", "network", "features", "input_dim",
+                  "param_dtype", "fvi", "cost", "metrics"}
+_NETWORK_FIELDS = {"hidden", "out_dim", "head", "eps", "scale", "pd"}
+_FEATURE_FIELDS = {"state": {"kind", "scale"}, "radial": {"kind", "scale", "delta"},
+                   "edges": {"kind", "edges", "robot_dim", "scale"}}
+
+
+def validate_header(header, where: str = "checkpoint") -> None:
+    """Check every field of a checkpoint header: its type and range.
+
+    Fields: format_version (int), task (non-empty str), network (`NetworkConfig`'s fields:
+    hidden widths >= 1, out_dim >= 1, head in HEADS, eps and scale > 0, pd >= 0),
+    features (kind state / radial / edges with scale > 0, delta > 0, edges as pairs of
+    distinct robot indices >= 0, robot_dim >= 1), input_dim (int >= 1), param_dtype
+    (float32 or float64), fvi / metrics (JSON objects) and cost (a JSON object whose
+    entries the learned tasks read are checked: c and state_weight finite >= 0, box
+    finite > 0, Q a finite square matrix, W a finite non-negative square matrix, R "I" or
+    a finite square matrix). Unknown fields are refused.
+
+    Raises:
+        ValueError: naming the first field that is missing, unknown, or out of range.
+    """
+    _check_keys(header, where, "header", _HEADER_FIELDS)
+    h = header
+    _check(_integer(h["format_version"]), where, "format_version", "an integer",
+           h["format_version"])
+    _check(isinstance(h["task"], str) and h["task"] != "", where, "task",
+           "a non-empty string", h["task"])
+    net = h["network"]
+    _check_keys(net, where, "network", _NETWORK_FIELDS)
+    _check(isinstance(net["hidden"], list) and all(_integer(w) and w >= 1
+                                                   for w in net["hidden"]),
+           where, "network.hidden", "a list of integers >= 1", net["hidden"])
+    _check(_integer(net["out_dim"]) and net["out_dim"] >= 1, where, "network.out_dim",
+           "an integer >= 1", net["out_dim"])
+    _check(net["head"] in HEADS, where, "network.head", f"one of {HEADS}", net["head"])
+    for k in ("eps", "scale"):
+        _check(_number(net[k]) and net[k] > 0, where, f"network.{k}",
+               "a finite number > 0", net[k])
+    _check(_number(net["pd"]) and net["pd"] >= 0, where, "network.pd",
+           "a finite number >= 0", net["pd"])
+    feat = h["features"]
+    _check(isinstance(feat, dict) and feat.get("kind") in _FEATURE_FIELDS, where,
+           "features.kind", f"one of {tuple(_FEATURE_FIELDS)}",
+           feat.get("kind") if isinstance(feat, dict) else feat)
+    _check_keys(feat, where, "features", _FEATURE_FIELDS[feat["kind"]])
+    _check(_number(feat["scale"]) and feat["scale"] > 0, where, "features.scale",
+           "a finite number > 0", feat["scale"])
+    if "delta" in feat:
+        _check(_number(feat["delta"]) and feat["delta"] > 0, where, "features.delta",
+               "a finite number > 0", feat["delta"])
+    if "edges" in feat:
+        _check(isinstance(feat["edges"], list) and all(
+            isinstance(e, list) and len(e) == 2 and all(_integer(i) and i >= 0 for i in e)
+            and e[0] != e[1] for e in feat["edges"]), where, "features.edges",
+            "a list of [i, j] pairs of distinct robot indices >= 0", feat["edges"])
+        _check(_integer(feat["robot_dim"]) and feat["robot_dim"] >= 1, where,
+               "features.robot_dim", "an integer >= 1", feat["robot_dim"])
+    _check(_integer(h["input_dim"]) and h["input_dim"] >= 1, where, "input_dim",
+           "an integer >= 1", h["input_dim"])
+    _check(h["param_dtype"] in PARAM_DTYPES, where, "param_dtype", f"one of {PARAM_DTYPES}",
+           h["param_dtype"])
+    for k in ("fvi", "metrics", "cost"):
+        _check(isinstance(h[k], dict), where, k, "a JSON object", h[k])
+    cost = h["cost"]
+    for k in ("c", "state_weight"):
+        if k in cost:
+            _check(_number(cost[k]) and cost[k] >= 0, where, f"cost.{k}",
+                   "a finite number >= 0", cost[k])
+    if "box" in cost:
+        _check(_number(cost["box"]) and cost["box"] > 0, where, "cost.box",
+               "a finite number > 0", cost["box"])
+    if "Q" in cost:
+        _check_matrix(cost["Q"], where, "cost.Q")
+    if "W" in cost:
+        _check_matrix(cost["W"], where, "cost.W", nonneg=True)
+    if "R" in cost and cost["R"] != "I":
+        _check_matrix(cost["R"], where, "cost.R")
 
 
 def load_checkpoint(path, expect_task: str | None = None) -> Checkpoint:
@@ -195,32 +338,47 @@ def loads_checkpoint(blob: bytes, expect_task: str | None = None, name: str = "<
         raise ValueError(f"{where} is not a valid msgpack file (corrupted?): {err}") from err
     if not isinstance(outer, dict) or outer.get("magic") != MAGIC:
         raise ValueError(f"{where} is not a prioqp value-network checkpoint (bad magic)")
+    text, payload = outer.get("header"), outer.get("payload")
+    if not isinstance(text, str) or not isinstance(payload, bytes):
+        raise ValueError(f"{where} is corrupted: its header or payload is missing")
     try:
-        header = json.loads(outer["header"])
-        payload = outer["payload"]
-    except (KeyError, TypeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{where} has a missing or corrupted header: {err}") from err
+        header = json.loads(text)
+    except (ValueError, RecursionError) as err:
+        raise ValueError(f"{where} has a corrupted header (not JSON): {err}") from err
+    if not isinstance(header, dict):
+        raise ValueError(f"{where} has a corrupted header (not a JSON object)")
     version = header.get("format_version")
+    if version == 1:
+        raise ValueError(
+            f"{where} has format version 1, whose checksum does not cover the header; this "
+            f"prioqp_jax reads version {FORMAT_VERSION} only (retrain with `prioqp train`)"
+        )
     if version != FORMAT_VERSION:
         raise ValueError(
             f"{where} has format version {version!r}; this prioqp_jax reads version "
             f"{FORMAT_VERSION} (retrain with `prioqp train`)"
         )
-    if not isinstance(payload, bytes) or hashlib.sha256(payload).hexdigest() != header.get(
-        "payload_sha256"
-    ):
-        raise ValueError(f"{where} is corrupted: the parameter payload fails its checksum")
-    if expect_task is not None and header.get("task") != expect_task:
-        raise ValueError(f"{where} holds task {header.get('task')!r}, expected {expect_task!r}")
+    digest = outer.get("sha256")
+    if set(outer) != {"magic", "header", "payload", "sha256"} or not isinstance(digest, str):
+        raise ValueError(f"{where} is corrupted: unexpected fields {sorted(map(str, outer))}")
+    if digest != checksum(text, payload):
+        raise ValueError(f"{where} is corrupted: the header and parameters fail their checksum")
+    if text != canonical_header_text(header):
+        raise ValueError(f"{where} has a header that is not in canonical form")
+    validate_header(header, where)
+    if expect_task is not None and header["task"] != expect_task:
+        raise ValueError(f"{where} holds task {header['task']!r}, expected {expect_task!r}")
     try:
         net = ValueNetwork(
             features_from_dict(header["features"]), NetworkConfig.from_dict(header["network"])
         )
-        dtype = jnp.dtype(header.get("param_dtype", "float32"))
-        template = _template(net, int(header["input_dim"]), dtype)
-        state = serialization.msgpack_restore(payload)
+        template = _template(net, header["input_dim"], jnp.dtype(header["param_dtype"]))
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{where} has an invalid configuration: {err}") from err
+    try:
+        state = serialization.msgpack_restore(payload)
+    except Exception as err:  # msgpack raises several types on garbage
+        raise ValueError(f"{where} has a parameter payload that does not parse: {err}") from err
     params = _match(template, state, where)
     return Checkpoint(net=net, params=params, header=header)
 
