@@ -62,7 +62,8 @@ def _cmd_hexagon(args) -> int:
         d = ", ".join(f"{v:.3f}" for v in ph["goal_distance"])
         print(f"  end of phase {ph['phase']} (t={ph['t']:.0f} s): worst edge error "
               f"{ph['worst_edge_error']:.3f}, goal distances [{d}]")
-    what = "every step" if settings.safety_radius is not None else "the recorded frames"
+    every = settings.rollout_record_every
+    what = "every step" if every == 1 else f"every {every} steps"
     print(f"closest pair of robots over {what}: {result['min_pair_distance']:.4f}"
           + (f" (axle centres: {result['min_center_distance']:.4f})"
              if "min_center_distance" in result else ""))

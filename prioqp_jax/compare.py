@@ -6,9 +6,13 @@ Schemes (same tasks, rows, bounds, safety rows and priority stacks; `prioqp_jax.
     weighted       one QP, slacks weighted kappa (1/l)^(levels below the top)
 
 Table, per phase and scheme: every task's error at the end of the phase (formation: worst
-edge error | ||x_i - x_j|| - W_ij |; goal tasks: distance to the goal), its time to converge
-(from the phase start until the error is <= `tol` at every later recorded frame of the phase;
-"-" when it is not within tol at the phase end), and the QP time per control step.
+edge error | ||x_i - x_j|| - W_ij |; goal tasks: distance to the goal), taken from the
+state at the exact step where the phase's stack ends, its time to converge (from the phase
+start until the error is <= `tol` at every later frame of the phase; "-" when it is not
+within tol at the phase end), and the QP time per control step. The rollouts keep a frame
+every `HexagonSettings.switch_record_every` steps (a divisor of `record_every` that makes
+every switch step a frame; `record_every` itself when it divides them); the JSON's `t` and
+`errors` keep one frame in `record_every`.
 
 QP time per step: the jitted single-state controller (rows + every QP it solves, cold
 start) mapped sequentially (`lax.map`) over states recorded in that phase, with that phase's
@@ -45,9 +49,10 @@ from prioqp_jax.scenarios import (
     NUM_ROBOTS,
     TASK_NAMES,
     HexagonSettings,
+    frame_index,
     hexagon_problem,
 )
-from prioqp_jax.simulate import simulate
+from prioqp_jax.simulate import SimConfig, simulate
 from prioqp_jax.tasks import hexagon_weights, worst_edge_error
 
 
@@ -122,6 +127,10 @@ def run_compare(
     """
     settings = HexagonSettings() if settings is None else settings
     scenario, config = hexagon_problem(settings)
+    every = settings.switch_record_every
+    if every != config.record_every:  # every switch step a frame (module docstring)
+        config = SimConfig(config.controller, config.dt, config.num_steps, record_every=every)
+    keep = slice(None, None, settings.record_every // every)
     dtype = scenario.x0.dtype
     base = BaselineScenario(
         x0=scenario.x0,
@@ -165,7 +174,7 @@ def run_compare(
         err = task_errors(x)
         per_phase = []
         for k, (a, b) in enumerate(phases):
-            i_end = int(np.argmin(np.abs(t - b)))
+            i_end = frame_index(t, b)
             per_phase.append({
                 "phase": k + 1,
                 "final_error": err[i_end].tolist(),
@@ -176,8 +185,8 @@ def run_compare(
         pos = x[:, : 2 * NUM_ROBOTS].reshape(len(x), NUM_ROBOTS, 2)
         result["schemes"][s] = {
             "phases": per_phase,
-            "t": t.tolist(),
-            "errors": err.tolist(),
+            "t": t[keep].tolist(),
+            "errors": err[keep].tolist(),
             "failed_steps": int(traj.failed_steps),
             "max_qp_iterations": int(traj.max_iterations),
             "min_pair_distance_frames": float(min_pair_distance(pos).min()),
@@ -187,7 +196,8 @@ def run_compare(
     result["settings"] = {
         "value_functions": settings.value_functions, "l": settings.l, "kappa": settings.kappa,
         "dt": settings.dt, "speed_limit": settings.speed_limit,
-        "record_every": settings.record_every, "safety_radius": settings.safety_radius,
+        "record_every": settings.record_every, "rollout_record_every": every,
+        "safety_radius": settings.safety_radius,
         "robot": settings.robot, "num_steps": settings.num_steps,
         "timing_states_per_phase": timing_states, "repeats": repeats, "dtype": str(dtype),
     }

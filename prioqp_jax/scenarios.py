@@ -23,6 +23,8 @@ the tasks, the phase outcomes and the recorded `positions` are those of the virt
 
 from __future__ import annotations
 
+import math
+import operator
 import time
 from dataclasses import dataclass
 
@@ -65,6 +67,10 @@ HEXAGON_STACKS = (
     (30.0, ((0,), (1,), (2, 3))),
 )
 HEXAGON_DURATION = 45.0
+#: Times (s) at which the phases end: the switches and the end of the run.
+PHASE_ENDS = tuple(s for s, _ in HEXAGON_STACKS[1:]) + (HEXAGON_DURATION,)
+#: Most control steps a rollout may take (its step counter is a 32-bit integer).
+MAX_STEPS = 2**31 - 1
 #: Initial headings of the unicycle robots (rad): varied, none facing its first motion.
 HEXAGON_THETA0 = np.array([0.0, 2.0, -2.5, 1.0, -1.0, 3.0])
 ROBOTS = ("single-integrator", "unicycle")
@@ -141,16 +147,52 @@ class HexagonSettings:
             raise ValueError(f"ell must be positive, got {self.ell}")
         if self.omega_max is not None and not self.omega_max > 0:
             raise ValueError(f"omega_max must be positive or None, got {self.omega_max}")
-        steps = round(HEXAGON_DURATION / self.dt)
-        if abs(steps * self.dt - HEXAGON_DURATION) > 1e-9 or steps % self.record_every:
+        try:
+            positive = not isinstance(self.record_every, bool) and (
+                operator.index(self.record_every) >= 1)
+        except TypeError:
+            positive = False
+        if not positive:
+            raise ValueError(f"record_every must be an integer >= 1, got {self.record_every!r}")
+        for t in PHASE_ENDS:
+            # the stack switches at t: it must fall on a step, or the phase outcome is
+            # taken from a state on the wrong side of the switch
+            if abs(round(t / self.dt) * self.dt - t) > 1e-9:
+                raise ValueError(
+                    f"dt={self.dt} must divide the switch times and the duration "
+                    f"{PHASE_ENDS} s into whole numbers of steps"
+                )
+        if self.num_steps % self.record_every:
             raise ValueError(
-                f"dt={self.dt} must divide {HEXAGON_DURATION} s into a number of steps "
-                f"that record_every={self.record_every} divides"
+                f"record_every={self.record_every} must divide the number of steps "
+                f"{self.num_steps} (45 s / dt)"
+            )
+        if self.num_steps > MAX_STEPS:
+            raise ValueError(
+                f"dt={self.dt} makes {self.num_steps} steps; at most {MAX_STEPS} are supported"
             )
 
     @property
     def num_steps(self) -> int:
         return round(HEXAGON_DURATION / self.dt)
+
+    @property
+    def phase_end_steps(self) -> tuple[int, ...]:
+        """The step index at which each phase ends (its state is the phase's outcome)."""
+        return tuple(round(t / self.dt) for t in PHASE_ENDS)
+
+    @property
+    def switch_record_every(self) -> int:
+        """The largest divisor of `record_every` that divides every phase end step, so
+        that the state at each switch step is a frame (`record_every` itself whenever it
+        already divides them)."""
+        return math.gcd(self.record_every, *self.phase_end_steps)
+
+    @property
+    def rollout_record_every(self) -> int:
+        """Steps between the frames `run_hexagon`'s rollout keeps: `switch_record_every`,
+        or 1 with a safety radius (the distance check sees every step)."""
+        return 1 if self.safety_radius is not None else self.switch_record_every
 
     @property
     def turn_rate_limit(self) -> float:
@@ -243,25 +285,46 @@ def hexagon_problem(
     return scenario, config
 
 
+def frame_index(t, time_s: float) -> int:
+    """Index of the frame of `t` (frame times, (T,)) recorded at `time_s`.
+
+    Raises:
+        ValueError: no frame sits at `time_s` (within a quarter of the frame spacing).
+    """
+    t = np.asarray(t)
+    i = int(np.argmin(np.abs(t - time_s)))
+    spacing = float(np.min(np.diff(t))) if len(t) > 1 else 1.0
+    if abs(float(t[i]) - time_s) > 0.25 * spacing:
+        raise ValueError(
+            f"the trajectory has no frame at t = {time_s} s (frames every {spacing:g} s): "
+            f"record at a step count that divides the switch steps"
+        )
+    return i
+
+
 def phase_outcomes(traj: Trajectory, goals=HEXAGON_GOALS) -> list[dict]:
     """At the end of each phase: worst formation edge error and goal distances.
 
-    Returns one dict per phase with `t`, `worst_edge_error` (max over edges of
+    The state is the one at the exact step where the phase's stack ends (15 s, 30 s, 45 s),
+    which must be a frame of `traj` (`HexagonSettings.switch_record_every` makes it one).
+
+    Returns one dict per phase with `t` (its end), `worst_edge_error` (max over edges of
     | ||x_i - x_j|| - W_ij |, in units of the side) and `goal_distance` [3].
+
+    Raises:
+        ValueError: `traj` has no frame at a phase end.
     """
     W = hexagon_weights()
     t = np.asarray(traj.t)
     # positions come first in the state (single integrators, unicycles' virtual points)
     pos = np.asarray(traj.x)[:, : 2 * NUM_ROBOTS].reshape(len(t), NUM_ROBOTS, 2)
-    ends = [s for s, _ in HEXAGON_STACKS[1:]] + [HEXAGON_DURATION]
     out = []
-    for k, t_end in enumerate(ends):
-        i = int(np.argmin(np.abs(t - t_end)))
-        p = pos[i]
+    for k, t_end in enumerate(PHASE_ENDS):
+        p = pos[frame_index(t, t_end)]
         out.append(
             {
                 "phase": k + 1,
-                "t": float(t[i]),
+                "t": float(t_end),
                 "worst_edge_error": float(worst_edge_error(p, W)),
                 "goal_distance": [float(np.linalg.norm(p[j] - goals[j])) for j in range(3)],
             }
@@ -275,17 +338,19 @@ def run_hexagon(settings: HexagonSettings = HexagonSettings()) -> dict:
     Keys: t [T], positions [T][6][2], goals [3][2], J [T][4], W [6][6], switch_times,
     stacks, task_names, phases (per-phase outcomes), settings, failed_steps, compile_s,
     wall_s, max_qp_iterations, min_pair_distance (closest two robots' positions over the
-    recorded frames; over *every* step when `safety_radius` is set, see below). Unicycles
+    rollout's frames, see below; *every* step when `safety_radius` is set). Unicycles
     add headings [T][6], centers [T][6][2] (axle centres) and min_center_distance.
 
-    With `safety_radius` set the rollout records every step (so that the safety check sees
-    every state, not one in `record_every`) and the result keeps one frame in
-    `record_every`; `steps_checked` says how many states the distances were taken over.
+    The rollout keeps a frame every `settings.rollout_record_every` steps: a divisor of
+    `record_every` at which every phase end is a frame, so `phases` are the states at the
+    exact switch steps whatever `record_every` is; every step with `safety_radius` set (so
+    that the safety check sees every state). The result keeps one frame in `record_every`;
+    `steps_checked` says how many states the distances were taken over.
     """
     scenario, config = hexagon_problem(settings)
-    every_step = settings.safety_radius is not None
-    if every_step:
-        config = SimConfig(config.controller, config.dt, config.num_steps, record_every=1)
+    every = settings.rollout_record_every
+    if every != config.record_every:
+        config = SimConfig(config.controller, config.dt, config.num_steps, record_every=every)
     t0 = time.perf_counter()
     compiled = jax.jit(simulate, static_argnames="config").lower(scenario, config).compile()
     compile_s = time.perf_counter() - t0
@@ -301,8 +366,9 @@ def run_hexagon(settings: HexagonSettings = HexagonSettings()) -> dict:
     if settings.robot == "unicycle":
         centers_all = np.asarray(config.controller.dynamics.centers(jnp.asarray(x_all)))
         extra["min_center_distance"] = float(min_pair_distance(centers_all).min())
-    if every_step:
-        keep = slice(None, None, settings.record_every)
+    phases = phase_outcomes(traj)
+    if every != settings.record_every:
+        keep = slice(None, None, settings.record_every // every)
         traj = jax.tree_util.tree_map(
             lambda a: a[keep] if getattr(a, "ndim", 0) >= 1 else a, traj
         )
@@ -324,7 +390,7 @@ def run_hexagon(settings: HexagonSettings = HexagonSettings()) -> dict:
         "switch_times": [s for s, _ in HEXAGON_STACKS[1:]],
         "stacks": [{"start": s, "levels": [list(v) for v in lv]} for s, lv in HEXAGON_STACKS],
         "task_names": list(TASK_NAMES),
-        "phases": phase_outcomes(traj),
+        "phases": phases,
         "settings": {
             "value_functions": settings.value_functions,
             "l": settings.l,
@@ -333,6 +399,7 @@ def run_hexagon(settings: HexagonSettings = HexagonSettings()) -> dict:
             "speed_limit": settings.speed_limit,
             "num_steps": settings.num_steps,
             "record_every": settings.record_every,
+            "rollout_record_every": every,
             "safety_radius": settings.safety_radius,
             "safety_gamma": settings.safety_gamma,
             "robot": settings.robot,

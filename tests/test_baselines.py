@@ -164,3 +164,20 @@ def test_rollout_matches_loop_and_switching_does_not_recompile():
     before = simulate_baseline._cache_size()
     simulate_baseline(scen([(0.0, STACKS[1]), (0.02, STACKS[0])]), sim, "weighted")
     assert simulate_baseline._cache_size() == before
+
+
+def test_compare_reports_each_phase_at_its_switch_step(monkeypatch):
+    """`prioqp compare`'s final errors are the states at the switch steps even when
+    record_every (9) does not divide them (150, 300): those of an every-step rollout."""
+    from prioqp_jax import compare
+    from prioqp_jax.scenarios import HexagonSettings, run_hexagon
+
+    monkeypatch.setattr(compare, "SCHEMES", ("k-matrix",))  # the K-matrix rollout suffices
+    monkeypatch.setattr(compare, "qp_step_times", lambda *a, **k: {"k-matrix": [0.0] * 3})
+    r = compare.run_compare(HexagonSettings(value_functions="analytic", dt=0.1,
+                                            record_every=9))
+    exact = run_hexagon(HexagonSettings(value_functions="analytic", dt=0.1, record_every=1))
+    for p, q in zip(r["schemes"]["k-matrix"]["phases"], exact["phases"], strict=True):
+        np.testing.assert_allclose(p["final_error"],
+                                   [q["worst_edge_error"], *q["goal_distance"]], rtol=1e-12)
+    assert len(r["schemes"]["k-matrix"]["t"]) == 450 // 9 + 1

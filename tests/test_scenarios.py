@@ -53,3 +53,48 @@ def test_hexagon_result_has_the_documented_keys(analytic_run):
     assert np.asarray(r["W"]).shape == (6, 6)
     assert r["switch_times"] == [15.0, 30.0]
     assert r["t"][0] == 0.0 and abs(r["t"][-1] - 45.0) < 1e-9
+
+
+# --------------------------------------------------------------------------- phase ends
+
+
+@pytest.fixture(scope="module")
+def coarse_runs():
+    """The analytic experiment at dt = 0.1 (switches at steps 150 and 300), four ways (two
+    compiled rollouts: frames every 3 and every 150 steps)."""
+    return {every: run_hexagon(HexagonSettings(value_functions="analytic", dt=0.1,
+                                               record_every=every))
+            for every in (3, 9, 150, 450)}
+
+
+@pytest.mark.parametrize("every, divisor", [(9, 3), (450, 150)])
+def test_phase_outcomes_are_the_states_at_the_switch_steps(coarse_runs, every, divisor):
+    # record_every = 9 or 450 does not divide the switch steps 150 and 300; the outcomes
+    # must still be those at steps 150, 300, 450, i.e. those of a run whose recorded
+    # frames include those steps (record_every = 3 or 150)
+    exact, r = coarse_runs[divisor]["phases"], coarse_runs[every]["phases"]
+    assert [p["t"] for p in r] == [15.0, 30.0, 45.0]
+    for p, q in zip(r, exact, strict=True):
+        np.testing.assert_allclose(p["goal_distance"], q["goal_distance"], rtol=1e-12)
+        np.testing.assert_allclose(p["worst_edge_error"], q["worst_edge_error"], rtol=1e-12)
+    # the goal robots are near their goals at the end of phase 1 (0.120, 0.098, 0.114)
+    assert max(exact[0]["goal_distance"]) < 0.13
+    # the recorded frames are still one every record_every steps
+    t = np.asarray(coarse_runs[every]["t"])
+    assert len(t) == 450 // every + 1
+    np.testing.assert_allclose(np.diff(t), 0.1 * every, rtol=1e-9)
+
+
+def test_a_record_every_that_divides_the_switches_is_used_as_it_is():
+    assert HexagonSettings(dt=1e-3, record_every=50).switch_record_every == 50
+    assert HexagonSettings(dt=0.1, record_every=50).switch_record_every == 50
+    assert HexagonSettings(dt=0.1, record_every=9).switch_record_every == 3
+    assert HexagonSettings(dt=0.1, record_every=450).switch_record_every == 150
+
+
+@pytest.mark.parametrize("dt", [0.09, 0.045, 0.0225])
+def test_dt_must_put_the_switch_times_on_steps(dt):
+    # each divides 45 s into whole steps but not 15 s: the switch would fall between steps
+    assert abs(round(45 / dt) * dt - 45) < 1e-9
+    with pytest.raises(ValueError, match="dt=.*switch times"):
+        HexagonSettings(dt=dt)
