@@ -17,7 +17,9 @@ import sys
 from prioqp_jax.argtypes import output_dir as _output_dir
 from prioqp_jax.argtypes import positive_float as _positive_float
 from prioqp_jax.argtypes import positive_int as _positive_int
-from prioqp_jax.argtypes import unit_interval as _unit_interval
+from prioqp_jax.argtypes import slack_ratio as _slack_ratio
+from prioqp_jax.argtypes import slack_weight as _slack_weight
+from prioqp_jax.argtypes import speed_bound as _speed_bound
 
 #: Modules that add their own subcommands: each defines add_subcommands(subparsers), and
 #: each subcommand sets `func(args) -> int` (raising ValueError on bad input).
@@ -33,6 +35,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _cmd_hexagon(args) -> int:
     from prioqp_jax import plotting
+    from prioqp_jax.limits import check_memory
     from prioqp_jax.outputs import check_output_dir, output_set
     from prioqp_jax.scenarios import HexagonSettings, run_hexagon
 
@@ -46,6 +49,9 @@ def _cmd_hexagon(args) -> int:
         safety_radius=args.safety_radius,
         robot=args.robot,
     )
+    check_memory(settings.memory_bytes(),
+                 f"--dt {args.dt} with --record-every {args.record_every}"
+                 + (" and --safety-radius" if settings.safety_radius is not None else ""))
     out = check_output_dir(args.out)
     extras = "" if settings.safety_radius is None else f", safety radius {settings.safety_radius}"
     print(f"hexagon: {settings.num_steps} steps of dt={settings.dt} s "
@@ -97,16 +103,17 @@ def build_parser() -> argparse.ArgumentParser:
     hx.add_argument("--value-functions", choices=("learned", "analytic"), default=None,
                     help="task value functions: the shipped learned networks or the "
                          "analytic E(x), ||x_j - g||^2 (default: learned when shipped)")
-    hx.add_argument("--l", type=_unit_interval, default=1e-3,
-                    help="priority slack ratio l in (0, 1) (default 1e-3)")
-    hx.add_argument("--kappa", type=_positive_float, default=10.0,
-                    help="slack weight kappa (default 10)")
+    hx.add_argument("--l", type=_slack_ratio, default=1e-3,
+                    help="priority slack ratio l in [1e-6, 0.5] (default 1e-3)")
+    hx.add_argument("--kappa", type=_slack_weight, default=10.0,
+                    help="slack weight kappa in [1e-2, 1e4] (default 10)")
     hx.add_argument("--dt", type=_positive_float, default=1e-3,
-                    help="integration step in s; must divide 45 s (default 1e-3)")
-    hx.add_argument("--speed-limit", type=_positive_float, default=0.5,
-                    help="per-component robot speed bound (default 0.5)")
+                    help="integration step in s, at most 0.1; must divide 15, 30 and 45 s "
+                         "(default 1e-3)")
+    hx.add_argument("--speed-limit", type=_speed_bound, default=0.5,
+                    help="per-component robot speed bound in [1e-3, 1e3] (default 0.5)")
     hx.add_argument("--record-every", type=_positive_int, default=50,
-                    help="steps between recorded frames (default 50)")
+                    help="steps between recorded frames; must divide 45 s / dt (default 50)")
     hx.add_argument("--safety-radius", type=_positive_float, default=None, metavar="R",
                     help="keep every pair of robots at least R apart with control barrier "
                          "function rows kept in the QP above every task (default: off)")

@@ -40,6 +40,7 @@ from prioqp_jax.baselines import (
     weighted_control,
 )
 from prioqp_jax.controller import prioritized_control
+from prioqp_jax.limits import BASE_BYTES, check_memory
 from prioqp_jax.priority import priority_matrix
 from prioqp_jax.safety import min_pair_distance
 from prioqp_jax.scenarios import (
@@ -111,6 +112,13 @@ def qp_step_times(scenario, config, states_by_phase, repeats: int = 3) -> dict:
     return out
 
 
+def compare_memory_bytes(settings: HexagonSettings) -> int:
+    """Estimated peak memory of `run_compare` (bytes): 8 KiB per rollout frame (three
+    schemes' trajectories, errors and JSON lists: 3.7 KiB measured) plus the runtime."""
+    frames = settings.num_steps // settings.switch_record_every + 1
+    return BASE_BYTES + 8192 * frames
+
+
 def run_compare(
     settings: HexagonSettings | None = None,
     tol: float = 0.05,
@@ -124,8 +132,18 @@ def run_compare(
         tol: error threshold of the time to converge.
         timing_states: states per phase timed for the QP time per step.
         repeats: timing repeats (best kept).
+
+    Raises:
+        ValueError: the run needs more memory than the machine has.
     """
     settings = HexagonSettings() if settings is None else settings
+    for name, v in (("timing_states", timing_states), ("repeats", repeats)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+    if not 0 < tol < np.inf:
+        raise ValueError(f"tol must be a positive finite number, got {tol!r}")
+    check_memory(compare_memory_bytes(settings),
+                 f"dt={settings.dt} with record_every={settings.record_every}")
     scenario, config = hexagon_problem(settings)
     every = settings.switch_record_every
     if every != config.record_every:  # every switch step a frame (module docstring)
@@ -249,8 +267,8 @@ def _cmd_compare(args) -> int:
         speed_limit=args.speed_limit, record_every=args.record_every,
         safety_radius=args.safety_radius, robot=args.robot,
     )
-    if args.timing_states < 1 or args.repeats < 1:
-        raise ValueError("--timing-states and --repeats must be >= 1")
+    check_memory(compare_memory_bytes(settings),
+                 f"--dt {args.dt} with --record-every {args.record_every}")
     out = check_output_dir(args.out)
     print(f"compare: hexagon ({settings.num_steps} steps, {settings.robot}) under "
           f"{', '.join(SCHEMES)} ...", flush=True)
@@ -270,7 +288,10 @@ def add_subcommands(subparsers) -> None:
     from prioqp_jax.argtypes import output_dir as _output_dir
     from prioqp_jax.argtypes import positive_float as _positive_float
     from prioqp_jax.argtypes import positive_int as _positive_int
-    from prioqp_jax.argtypes import unit_interval as _unit_interval
+    from prioqp_jax.argtypes import repeats as _repeats
+    from prioqp_jax.argtypes import slack_ratio as _slack_ratio
+    from prioqp_jax.argtypes import slack_weight as _slack_weight
+    from prioqp_jax.argtypes import speed_bound as _speed_bound
 
     p = subparsers.add_parser(
         "compare",
@@ -286,11 +307,14 @@ def add_subcommands(subparsers) -> None:
                    help="output directory (created if missing)")
     p.add_argument("--value-functions", choices=("learned", "analytic"), default=None,
                    help="task value functions (default: learned when shipped)")
-    p.add_argument("--l", type=_unit_interval, default=1e-3, help="slack ratio l (default 1e-3)")
-    p.add_argument("--kappa", type=_positive_float, default=10.0, help="slack weight (default 10)")
-    p.add_argument("--dt", type=_positive_float, default=1e-3, help="step in s (default 1e-3)")
-    p.add_argument("--speed-limit", type=_positive_float, default=0.5,
-                   help="per-component speed bound (default 0.5)")
+    p.add_argument("--l", type=_slack_ratio, default=1e-3,
+                   help="slack ratio l in [1e-6, 0.5] (default 1e-3)")
+    p.add_argument("--kappa", type=_slack_weight, default=10.0,
+                   help="slack weight in [1e-2, 1e4] (default 10)")
+    p.add_argument("--dt", type=_positive_float, default=1e-3,
+                   help="step in s, at most 0.1; must divide 15, 30 and 45 s (default 1e-3)")
+    p.add_argument("--speed-limit", type=_speed_bound, default=0.5,
+                   help="per-component speed bound in [1e-3, 1e3] (default 0.5)")
     p.add_argument("--record-every", type=_positive_int, default=50,
                    help="steps between recorded frames (default 50)")
     p.add_argument("--safety-radius", type=_positive_float, default=None, metavar="R",
@@ -299,6 +323,6 @@ def add_subcommands(subparsers) -> None:
                    default="single-integrator", help="robot model (default single-integrator)")
     p.add_argument("--timing-states", type=_positive_int, default=32,
                    help="states per phase timed for the QP time per step (default 32)")
-    p.add_argument("--repeats", type=_positive_int, default=3,
-                   help="timing repeats, best kept (default 3)")
+    p.add_argument("--repeats", type=_repeats, default=3,
+                   help="timing repeats, best kept, at most 1000 (default 3)")
     p.set_defaults(func=_cmd_compare)

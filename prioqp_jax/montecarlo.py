@@ -40,6 +40,7 @@ import numpy as np
 
 from prioqp_jax.controller import ControllerConfig
 from prioqp_jax.dynamics import single_integrator_team
+from prioqp_jax.limits import BASE_BYTES, MAX_STEPS, check_memory, check_seed
 from prioqp_jax.priority import PrioritySchedule, priority_selectors
 from prioqp_jax.scenarios import NUM_ROBOTS, hexagon_tasks
 from prioqp_jax.simulate import Scenario, SimConfig, map_leaves
@@ -131,8 +132,8 @@ class MonteCarloSettings:
                              f"got {self.value_functions!r}")
         if not 0 < self.dt <= 0.1:
             raise ValueError(f"dt must be in (0, 0.1], got {self.dt}")
-        if int(self.num_steps) < 1:
-            raise ValueError(f"num_steps must be >= 1, got {self.num_steps}")
+        if not 1 <= int(self.num_steps) <= MAX_STEPS:
+            raise ValueError(f"num_steps must be in [1, {MAX_STEPS}], got {self.num_steps}")
         if int(self.chunk) < 1:
             raise ValueError(f"chunk must be >= 1, got {self.chunk}")
         if not self.box > 0:
@@ -149,10 +150,24 @@ class MonteCarloSettings:
             raise ValueError(f"tolerance must be in (0, 1), got {self.tolerance}")
         if self.qp_tol is not None and not 0 < self.qp_tol < 1:
             raise ValueError(f"qp_tol must be in (0, 1) or None, got {self.qp_tol}")
+        check_seed(self.seed)
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if self.dtype == "float64" and not jax.config.jax_enable_x64:
             raise ValueError("dtype='float64' needs jax_enable_x64 (the prioqp CLI sets it)")
+
+    def memory_bytes(self, num_devices: int = 1) -> int:
+        """Estimated peak memory of `run_montecarlo` (bytes), from the sizes alone.
+
+        Per team ~4 KiB for its draw, final state, per-team results and their JSON (about
+        1.6 KiB measured); per team of a chunk 64 KiB for the compiled rollout's buffers
+        (XLA's memory analysis: 19 KiB per team at chunk 512, 58 KiB at chunk 64 with the
+        fixed part); plus the runtime (`prioqp_jax.limits.BASE_BYTES`).
+        """
+        teams = int(self.teams)
+        chunk = min(int(self.chunk), teams)
+        chunk += -chunk % max(int(num_devices), 1)
+        return BASE_BYTES + 4096 * teams + 65536 * chunk
 
     @property
     def solver_tol(self) -> float | None:
@@ -285,6 +300,9 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
         progress: show a tqdm bar over chunks.
         devices: devices to shard the teams over (default all).
 
+    Raises:
+        ValueError: the sizes need more memory than the machine has (`memory_bytes`).
+
     Returns:
         dict with per-team initial_KJ_norm, final_KJ_norm, top_level_error, stack, kappa,
         l, and the summary keys converged_fraction, tolerance, failed_steps, wall_s,
@@ -292,10 +310,12 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
     """
     from prioqp_jax.distributed import shard_teams, sharded_simulator, team_mesh
 
+    mesh = team_mesh(devices)
+    check_memory(settings.memory_bytes(mesh.size),
+                 f"teams={settings.teams} with chunk={settings.chunk}")
     key = jax.random.PRNGKey(settings.seed) if key is None else key
     draw = draw_teams(settings, key)
     config = settings.sim_config()
-    mesh = team_mesh(devices)
     N = int(settings.teams)
     chunk = min(int(settings.chunk), N)
     chunk += -chunk % mesh.size
@@ -432,6 +452,8 @@ def _cmd_montecarlo(args) -> int:
         dt=args.dt, num_steps=args.steps, chunk=args.chunk, tolerance=args.tolerance,
         seed=args.seed, dtype=args.dtype, qp_tol=args.qp_tol,
     ) for mode in modes]
+    check_memory(runs[0].memory_bytes(jax.device_count()),
+                 f"--teams {args.teams} with --chunk {args.chunk}")
     out = check_output_dir(args.out)
     with output_set() as outs:  # with --mode both: both studies' files, or none
         for s in runs:
@@ -451,6 +473,8 @@ def add_subcommands(subparsers) -> None:
     from prioqp_jax.argtypes import output_dir as _output_dir
     from prioqp_jax.argtypes import positive_float as _positive_float
     from prioqp_jax.argtypes import positive_int as _positive_int
+    from prioqp_jax.argtypes import qp_tolerance as _qp_tolerance
+    from prioqp_jax.argtypes import seed as _seed
     from prioqp_jax.argtypes import unit_interval as _unit_interval
 
     p = subparsers.add_parser(
@@ -471,17 +495,19 @@ def add_subcommands(subparsers) -> None:
                    help="realizable stacks, unrealizable stacks, or both (default realizable)")
     p.add_argument("--value-functions", choices=("learned", "analytic"), default="learned",
                    help="task value functions (default: the shipped learned networks)")
-    p.add_argument("--dt", type=_positive_float, default=0.1, help="step in s (default 0.1)")
+    p.add_argument("--dt", type=_positive_float, default=0.1,
+                   help="step in s, at most 0.1 (default 0.1)")
     p.add_argument("--steps", type=_positive_int, default=300,
-                   help="number of steps (default 300, i.e. 30 s)")
+                   help="number of steps, at most 2**31 - 1 (default 300, i.e. 30 s)")
     p.add_argument("--chunk", type=_positive_int, default=500,
                    help="teams per compiled call (default 500)")
     p.add_argument("--tolerance", type=_unit_interval, default=1e-2,
                    help="relative tolerance on ||KJ(T)||/||KJ(0)|| (default 1e-2)")
-    p.add_argument("--qp-tol", type=_unit_interval, default=None,
-                   help="QP scaled KKT tolerance (default 1e-11 in float64, the solver's "
-                        "default in float32)")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    p.add_argument("--qp-tol", type=_qp_tolerance, default=None,
+                   help="QP scaled KKT tolerance in [1e-14, 1e-3] (default 1e-11 in float64, "
+                        "the solver's default in float32)")
+    p.add_argument("--seed", type=_seed, default=0,
+                   help="PRNG seed in [0, 2**63 - 1] (default 0)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float64",
                    help="arithmetic of the rollout (default float64: float32 cannot resolve "
                         "the slacks of deep stacks and reports INACCURATE steps)")

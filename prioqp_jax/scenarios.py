@@ -34,6 +34,7 @@ import numpy as np
 
 from prioqp_jax.controller import ControllerConfig
 from prioqp_jax.dynamics import single_integrator_team, unicycle_team
+from prioqp_jax.limits import BASE_BYTES, MAX_STEPS, check_memory
 from prioqp_jax.priority import make_schedule
 from prioqp_jax.safety import min_pair_distance, safety_constraints
 from prioqp_jax.simulate import Scenario, SimConfig, Trajectory, simulate
@@ -69,8 +70,6 @@ HEXAGON_STACKS = (
 HEXAGON_DURATION = 45.0
 #: Times (s) at which the phases end: the switches and the end of the run.
 PHASE_ENDS = tuple(s for s, _ in HEXAGON_STACKS[1:]) + (HEXAGON_DURATION,)
-#: Most control steps a rollout may take (its step counter is a 32-bit integer).
-MAX_STEPS = 2**31 - 1
 #: Initial headings of the unicycle robots (rad): varied, none facing its first motion.
 HEXAGON_THETA0 = np.array([0.0, 2.0, -2.5, 1.0, -1.0, 3.0])
 ROBOTS = ("single-integrator", "unicycle")
@@ -193,6 +192,18 @@ class HexagonSettings:
         """Steps between the frames `run_hexagon`'s rollout keeps: `switch_record_every`,
         or 1 with a safety radius (the distance check sees every step)."""
         return 1 if self.safety_radius is not None else self.switch_record_every
+
+    def memory_bytes(self) -> int:
+        """Estimated peak memory of `run_hexagon` (bytes), from the frame counts alone.
+
+        1 KiB per rollout frame (state, input, slacks, values: 0.26-0.3 KiB of arrays, and
+        a NumPy copy) and 6 KiB per kept frame (the result's Python lists and its JSON
+        text: 2.3 KiB measured for single integrators, 4.0 KiB for unicycles), plus the
+        runtime (`prioqp_jax.limits.BASE_BYTES`).
+        """
+        rollout = self.num_steps // self.rollout_record_every + 1
+        kept = self.num_steps // self.record_every + 1
+        return BASE_BYTES + 1024 * rollout + 6144 * kept
 
     @property
     def turn_rate_limit(self) -> float:
@@ -346,7 +357,12 @@ def run_hexagon(settings: HexagonSettings = HexagonSettings()) -> dict:
     exact switch steps whatever `record_every` is; every step with `safety_radius` set (so
     that the safety check sees every state). The result keeps one frame in `record_every`;
     `steps_checked` says how many states the distances were taken over.
+
+    Raises:
+        ValueError: the run needs more memory than the machine has (`memory_bytes`).
     """
+    check_memory(settings.memory_bytes(),
+                 f"dt={settings.dt} with record_every={settings.record_every}")
     scenario, config = hexagon_problem(settings)
     every = settings.rollout_record_every
     if every != config.record_every:

@@ -322,3 +322,73 @@ def test_bad_out_is_refused_before_any_work(command, where, tmp_path, capsys,
     err = capsys.readouterr().err.strip()
     assert err.startswith("prioqp: error:") and "\n" not in err and "--out" in err
     assert (tmp_path / "file").read_text() == "x"
+
+
+_NUMBER_CLASSES = ["-1", "0", "abc", "nan", "inf", "-inf"]
+_HEXAGON_BAD = [
+    *[("--l", v) for v in [*_NUMBER_CLASSES, "0.7", "1e-300", "1e300"]],
+    *[("--kappa", v) for v in [*_NUMBER_CLASSES, "1e-300", "1e300"]],
+    *[("--dt", v) for v in [*_NUMBER_CLASSES, "0.2", "0.09", "1e-8", "1e300"]],
+    *[("--speed-limit", v) for v in [*_NUMBER_CLASSES, "1e-300", "1e300"]],
+    *[("--record-every", v) for v in ["-1", "0", "abc", "nan", "1.5", "7", str(10**30)]],
+    *[("--safety-radius", v) for v in [*_NUMBER_CLASSES, "2", "1e300"]],
+    ("--robot", "quadrotor"), ("--value-functions", "magic"),
+]
+BAD_VALUES = [
+    *[("hexagon", opt, v) for opt, v in _HEXAGON_BAD],
+    *[("compare", opt, v) for opt, v in _HEXAGON_BAD],
+    *[("compare", "--timing-states", v) for v in ["-1", "0", "abc", "1.5"]],
+    *[("compare", "--repeats", v) for v in ["-1", "0", "abc", str(10**9)]],
+    *[("montecarlo", "--teams", v) for v in ["-1", "0", "abc", "1.5", "1e3"]],
+    *[("montecarlo", "--dt", v) for v in [*_NUMBER_CLASSES, "0.5"]],
+    *[("montecarlo", "--steps", v) for v in ["-1", "0", "abc", str(2**31)]],
+    *[("montecarlo", "--chunk", v) for v in ["-1", "0", "abc"]],
+    *[("montecarlo", "--tolerance", v) for v in [*_NUMBER_CLASSES, "1", "1e300"]],
+    *[("montecarlo", "--qp-tol", v) for v in [*_NUMBER_CLASSES, "1e-300", "0.5"]],
+    *[("montecarlo", "--seed", v) for v in ["-1", "abc", "1.5", "nan", str(2**63),
+                                           "18446744073709551616"]],
+    ("montecarlo", "--dtype", "float16"), ("montecarlo", "--mode", "x"),
+    ("montecarlo", "--value-functions", "magic"),
+    *[("train", "--seed", v) for v in ["-1", "abc", str(2**63), "18446744073709551616"]],
+    *[("train", "--epochs", v) for v in ["-1", "0", "abc", "1.5"]],
+    *[("train", "--batch-size", v) for v in ["-1", "0", "abc", "1.5"]],
+    *[("double-integrator", "--seed", v) for v in ["-1", "abc", "18446744073709551616"]],
+    *[("double-integrator", "--epochs", v) for v in ["-1", "0", "abc", "inf"]],
+]
+
+
+@pytest.mark.parametrize("command, option, value", BAD_VALUES)
+def test_every_bad_value_is_one_line_naming_the_option_before_any_work(
+    command, option, value, tmp_path, capsys, no_computation
+):
+    out = tmp_path / "out"
+    try:
+        code = main([*COMMANDS[command], "--out", str(out), option, value])
+    except SystemExit as e:
+        code = e.code
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("prioqp: error:") and "\n" not in err, err
+    name = option.lstrip("-")
+    assert option in err or name.replace("-", "_") in err, err
+    assert not out.exists()  # refused before anything was created
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["montecarlo", "--teams", "10000000000"], "--teams 10000000000"),
+    (["montecarlo", "--teams", "1000000", "--chunk", "1000000"], "--chunk 1000000"),
+    (["hexagon", "--dt", "1e-7", "--record-every", "1"], "--dt 1e-07"),
+    (["compare", "--dt", "1e-7", "--record-every", "1"], "--dt 1e-07"),
+    (["train", "go-to-goal", "--batch-size", str(10**12)], "--batch-size"),
+    (["double-integrator", "--epochs", str(10**12)], "--epochs"),
+])
+def test_sizes_that_cannot_fit_are_refused_with_the_estimate(argv, names, tmp_path, capsys,
+                                                             monkeypatch, no_computation):
+    from prioqp_jax import limits
+
+    monkeypatch.setattr(limits, "machine_memory_bytes", lambda: 16 * 10**9)  # a 16 GB box
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("prioqp: error:") and "\n" not in err, err
+    assert names in err and "GB of memory" in err and "14.4 GB" in err, err
+    assert not (tmp_path / "out").exists()

@@ -14,12 +14,14 @@ from prioqp_jax.outputs import check_output_dir, output_set
 
 
 def _cmd_train(args) -> int:
-    from prioqp_jax.learning.experiments import configure, train_task
+    from prioqp_jax.learning.experiments import check_training_memory, configure, train_task
 
     names = TASK_NAMES if args.task == "all" else (args.task,)
     fvi_kw = {"batch_size": args.batch_size} if args.batch_size else {}
     for name in names:  # every task's settings checked before the first one trains
-        configure(name, args.seed, args.epochs, **fvi_kw)
+        su = configure(name, args.seed, args.epochs, **fvi_kw)
+        check_training_memory(su, f"--batch-size {su.fvi.batch_size} with --epochs "
+                                  f"{su.fvi.iterations} ({name})")
     out = check_output_dir(args.out)
     summaries = {}
     # one result set: with `train all`, the files of every task (and the summary) are
@@ -44,9 +46,14 @@ def _cmd_train(args) -> int:
 
 
 def _cmd_double_integrator(args) -> int:
-    from prioqp_jax.learning.experiments import configure, run_double_integrator
+    from prioqp_jax.learning.experiments import (
+        check_training_memory,
+        configure,
+        run_double_integrator,
+    )
 
-    configure("double-integrator", args.seed, args.epochs)
+    su = configure("double-integrator", args.seed, args.epochs)
+    check_training_memory(su, f"--epochs {su.fvi.iterations}")
     out = check_output_dir(args.out)
     r = run_double_integrator(out, seed=args.seed, iterations=args.epochs, progress=not args.quiet)
     m = r["metrics"]

@@ -35,6 +35,7 @@ from prioqp_jax.learning.problems import (
     hexagon_shape,
     setup_for,
 )
+from prioqp_jax.limits import BASE_BYTES, check_memory, check_seed
 from prioqp_jax.lqr import double_integrator_lqr
 from prioqp_jax.outputs import output_set
 
@@ -214,12 +215,28 @@ def configure(name: str, seed: int | None = None, iterations: int | None = None,
     su = setup_for(name)
     kw = dict(fvi_kw)
     if seed is not None:
-        kw["seed"] = int(seed)
+        kw["seed"] = check_seed(seed)
     if iterations is not None:
         if int(iterations) < 1:
             raise ValueError(f"--epochs must be >= 1, got {iterations}")
         kw["iterations"] = int(iterations)
     return dataclasses.replace(su, fvi=dataclasses.replace(su.fvi, **kw)) if kw else su
+
+
+def training_memory_bytes(su: LearningSetup) -> int:
+    """Estimated peak memory of training `su` (bytes), from its sizes alone.
+
+    8 KiB per state of the FVI batch (XLA's memory analysis of one iteration: 0.5, 1.1 and
+    3.8 KiB per state for the double integrator, go-to-goal and the formation at batch
+    8,192), 1 KiB per iteration (the history and its JSON), plus the runtime.
+    """
+    return BASE_BYTES + 8192 * int(su.fvi.batch_size) + 1024 * int(su.fvi.iterations)
+
+
+def check_training_memory(su: LearningSetup, what: str | None = None) -> None:
+    """ValueError (with the estimate) if training `su` cannot fit in this machine's memory."""
+    what = what or f"batch_size={su.fvi.batch_size} with iterations={su.fvi.iterations}"
+    check_memory(training_memory_bytes(su), what)
 
 
 def train_setup(su: LearningSetup, progress=True, snapshot_at=()) -> FVIResult:
@@ -258,6 +275,7 @@ def train_task(
         summary dict: task, files, wall_time_s, final_bellman_residual, evaluation.
     """
     su = configure(name, seed, iterations, **fvi_kw)
+    check_training_memory(su)
     out = Path(out_dir)
     res = train_setup(su, progress=progress)
     evaluation = evaluate(su, res.params)
@@ -330,6 +348,7 @@ def run_double_integrator(
     """
     fl = _float()
     su = configure("double-integrator", seed, iterations, **fvi_kw)
+    check_training_memory(su)
     epochs = sorted({int(e) for e in record_epochs if 1 <= int(e) <= su.fvi.iterations})
     if su.fvi.iterations not in epochs:
         epochs.append(su.fvi.iterations)
