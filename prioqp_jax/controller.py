@@ -36,6 +36,7 @@ appear only where tasks truly conflict, which is what the priorities arbitrate.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -155,6 +156,100 @@ def _safe_sqrt(s: Array) -> Array:
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
 
 
+def _struct(a):
+    return jax.ShapeDtypeStruct(jnp.shape(a), jnp.result_type(a))
+
+
+@functools.lru_cache(maxsize=256)
+def _task_fault(task_key, params_key, x_struct) -> str | None:
+    """Why a task's functions cannot be evaluated at a state `x_struct`, or None (cached:
+    the key holds the task's static functions and the shapes/dtypes of its params)."""
+    fns, _ = task_key
+    treedef, leaf_structs = params_key
+    params = jax.tree_util.tree_unflatten(treedef, list(leaf_structs))
+    for what, fn in zip(("value", "state cost", "lambda"), fns, strict=True):
+        if fn is None:
+            continue
+        try:
+            out = jax.eval_shape(fn, params, x_struct)
+        except Exception as err:  # the task's own code: any failure means it does not fit
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            return f"its {what} fails at a state of shape {x_struct.shape}: {first}"
+        if jnp.shape(out) != ():
+            return f"its {what} returns shape {jnp.shape(out)} at a state, not a scalar"
+    return None
+
+
+def check_tasks_at(tasks, x) -> None:
+    """Raise ValueError naming the task unless every task evaluates to a scalar at `x`.
+
+    Catches, before anything is traced, tasks built for another team than `x` describes:
+    a formation W of the wrong size, a go-to-goal robot index beyond the team. Shapes
+    only (`jax.eval_shape`), cached per task structure.
+    """
+    x_struct = _struct(x)
+    for i, task in enumerate(tasks):
+        leaves, treedef = jax.tree_util.tree_flatten(task.params)
+        fns = (task.value_fn, task.state_cost_fn, task.lam_fn)
+        key = ((fns, task.name), (treedef, tuple(_struct(a) for a in leaves)))
+        try:
+            hash(key)
+        except TypeError:  # unhashable task functions: check without the cache
+            fault = _task_fault.__wrapped__(key[0], key[1], x_struct)
+        else:
+            fault = _task_fault(key[0], key[1], x_struct)
+        if fault:
+            raise ValueError(
+                f"tasks[{i}] ({task.name!r}) cannot be evaluated at the state: {fault} (a "
+                f"formation W or a robot index for another team size?)"
+            )
+
+
+def check_control_args(config, x, tasks, K=None, kappa=None, task_mask=None) -> None:
+    """Raise ValueError naming the argument unless the controller's inputs fit together.
+
+    Shapes and dtypes always (also under jit / vmap, where they are static); the tasks'
+    own evaluation at x (`check_tasks_at`) when x is concrete, i.e. before any tracing.
+
+    Args:
+        config: must be a `ControllerConfig`.
+        x: (n,) floating-point state, n = config.dynamics.state_dim.
+        tasks: a non-empty sequence of M `Task`s.
+        K: optional (R, M) prioritization matrix.
+        kappa: optional scalar.
+        task_mask: optional (M,).
+    """
+    if not isinstance(config, ControllerConfig):
+        raise ValueError(f"config must be a ControllerConfig, got {type(config).__name__}")
+    n = config.dynamics.state_dim
+    try:
+        shape, dtype = jnp.shape(x), jnp.result_type(x)
+    except TypeError:
+        raise ValueError(f"x must be an (n,) array with n = {n}, got {type(x).__name__}") \
+            from None
+    if shape != (n,):
+        raise ValueError(f"x must have shape (n,) = ({n},) for these dynamics, got {shape}")
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(
+            f"x must be a floating-point state (the rows differentiate J at x), got dtype "
+            f"{dtype}; pass e.g. x.astype(float)"
+        )
+    if isinstance(tasks, (Task, str, bytes)) or not isinstance(tasks, Sequence) or not tasks:
+        raise ValueError("tasks must be a non-empty sequence of Task")
+    for i, t in enumerate(tasks):
+        if not isinstance(t, Task):
+            raise ValueError(f"tasks[{i}] must be a Task, got {type(t).__name__}")
+    M = len(tasks)
+    if K is not None and (jnp.ndim(K) != 2 or jnp.shape(K)[1] != M):
+        raise ValueError(f"K must have shape (R, M) with M = {M} tasks, got {jnp.shape(K)}")
+    if kappa is not None and jnp.ndim(kappa) != 0:
+        raise ValueError(f"kappa must be a scalar, got shape {jnp.shape(kappa)}")
+    if task_mask is not None and jnp.shape(task_mask) != (M,):
+        raise ValueError(f"task_mask must have shape (M,) = ({M},), got {jnp.shape(task_mask)}")
+    if not isinstance(x, jax.core.Tracer):
+        check_tasks_at(tasks, x)
+
+
 def task_rows(
     config: ControllerConfig, x: Array, tasks: Sequence[Task], task_mask: Array | None = None
 ) -> TaskRows:
@@ -165,7 +260,12 @@ def task_rows(
         x: (n,) state.
         tasks: M tasks.
         task_mask: optional (M,) 0/1; a removed task's row becomes 0 <= delta_i.
+
+    Raises:
+        ValueError: naming the argument whose shape or dtype does not fit
+            (`check_control_args`).
     """
+    check_control_args(config, x, tasks, task_mask=task_mask)
     dyn = config.dynamics
     f0 = dyn.drift(x)
     f1 = dyn.input_matrix(x)
@@ -216,7 +316,12 @@ def build_qp(
 
     Returns:
         (the QP, the task rows it was built from).
+
+    Raises:
+        ValueError: naming the argument whose shape or dtype does not fit
+            (`check_control_args`).
     """
+    check_control_args(config, x, tasks, K, kappa, task_mask)
     rows = task_rows(config, x, tasks, task_mask)
     M, m = rows.a.shape
     dtype = rows.a.dtype
@@ -269,7 +374,12 @@ def prioritized_control(
 
     Returns:
         `ControlOutput` with u (m,), delta (M,), values (M,), status and the QP solution.
+
+    Raises:
+        ValueError: naming the argument whose shape or dtype does not fit
+            (`check_control_args`), before anything is traced.
     """
+    check_control_args(config, x, tasks, K, kappa, task_mask)
     qp, rows = build_qp(config, x, tasks, K, kappa, task_mask)
     sol = solve_qp(
         qp.P,

@@ -27,8 +27,11 @@ Levels = Sequence[Sequence[int]]
 
 
 def _check_levels(levels: Levels, num_tasks: int) -> list[list[int]]:
-    if isinstance(num_tasks, bool) or int(num_tasks) != num_tasks or num_tasks < 1:
+    if isinstance(num_tasks, bool) or not hasattr(num_tasks, "__index__") or num_tasks < 1:
         raise ValueError(f"num_tasks must be a positive integer, got {num_tasks!r}")
+    num_tasks = int(num_tasks)
+    if isinstance(levels, np.ndarray):
+        levels = levels.tolist()  # e.g. np.array([[0], [1]]): one task per level
     if isinstance(levels, (str, bytes)) or not isinstance(levels, Sequence):
         raise ValueError(f"levels must be a sequence of groups of task indices, got {levels!r}")
     checked: list[list[int]] = []
@@ -36,6 +39,9 @@ def _check_levels(levels: Levels, num_tasks: int) -> list[list[int]]:
     for k, level in enumerate(levels):
         if isinstance(level, (int, np.integer)):
             level = [level]  # a bare index is a level of one task
+        if isinstance(level, (str, bytes)) or not isinstance(level, (Sequence, np.ndarray)):
+            raise ValueError(f"levels[{k}] must be a task index or a group of task indices, "
+                             f"got {level!r}")
         level = list(level)
         if not level:
             raise ValueError(f"levels[{k}] is empty: every priority level needs a task")

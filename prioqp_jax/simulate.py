@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from prioqp_jax.controller import ControllerConfig, prioritized_control
+from prioqp_jax.controller import ControllerConfig, check_tasks_at, prioritized_control
 from prioqp_jax.priority import PrioritySchedule
 from prioqp_jax.qp import QPStatus, cold_start
 
@@ -129,11 +129,43 @@ def _step(config: SimConfig, scenario: Scenario, carry, k):
     return (x_next, out.qp), record
 
 
+def _check_scenario_data(one: Scenario, dtype) -> None:
+    """dtype of x0, the tasks against the state, the schedule's shapes (one team)."""
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(
+            f"scenario.x0 must be a floating-point state (the controller differentiates the "
+            f"tasks at it), got dtype {dtype}; pass e.g. x0.astype(float)"
+        )
+    M = len(one.tasks)
+    if M < 1:
+        raise ValueError("scenario.tasks must hold at least one Task")
+    if not isinstance(one.schedule, PrioritySchedule):
+        raise ValueError(f"scenario.schedule must be a PrioritySchedule, got "
+                         f"{type(one.schedule).__name__}")
+    sch = one.schedule
+    if sch.num_tasks != M:
+        raise ValueError(
+            f"scenario.schedule is built for {sch.num_tasks} tasks, "
+            f"but scenario.tasks holds {M}"
+        )
+    S, R = jnp.shape(sch.start_times)[-1:] or (0,), sch.num_rows
+    shapes = {"start_times": (jnp.shape(sch.start_times), (*S,)),
+              "upper": (jnp.shape(sch.upper), (*S, R, M)),
+              "lower": (jnp.shape(sch.lower), (*S, R, M)),
+              "task_mask": (jnp.shape(sch.task_mask), (*S, M)),
+              "l": (jnp.shape(sch.l), ())}
+    for field, (got, want) in shapes.items():
+        if got != want:
+            raise ValueError(f"scenario.schedule.{field} must have shape {want}, got {got}")
+    check_tasks_at(one.tasks, jax.ShapeDtypeStruct(jnp.shape(one.x0), dtype))
+
+
 def check_scenario(scenario: Scenario, config: SimConfig, in_axes=None) -> None:
     """Raise `ValueError` naming the field if a scenario does not fit the config.
 
-    Checks shapes always and values (kappa > 0, finite x0, every team) where they are
-    concrete, so a bad argument fails before anything is traced.
+    Checks shapes and dtypes always (x0 floating-point, the schedule's arrays, every task
+    evaluable at x0: `controller.check_tasks_at`) and values (kappa > 0, finite x0, every
+    team) where they are concrete, so a bad argument fails before anything is traced.
 
     Args:
         scenario: one team, or a batch of teams when `in_axes` is given.
@@ -155,14 +187,7 @@ def check_scenario(scenario: Scenario, config: SimConfig, in_axes=None) -> None:
         one = team_view(scenario, in_axes)
     elif x0.ndim != 1 or x0.shape[0] != n:
         raise ValueError(f"scenario.x0 must have shape (n,) with n = {n}, got {x0.shape}")
-    M = len(one.tasks)
-    if M < 1:
-        raise ValueError("scenario.tasks must hold at least one Task")
-    if one.schedule.num_tasks != M:
-        raise ValueError(
-            f"scenario.schedule is built for {one.schedule.num_tasks} tasks, "
-            f"but scenario.tasks holds {M}"
-        )
+    _check_scenario_data(one, x0.dtype)
     if jnp.ndim(one.kappa) != 0:
         raise ValueError(f"scenario.kappa must be a scalar per team, got shape "
                          f"{jnp.shape(scenario.kappa)}")

@@ -25,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -136,13 +137,43 @@ class ScaledValue:
         return self.weight * self.value_fn(params, x)
 
 
+def _index(value, name: str, lo: int = 0, hi: int | None = None) -> int:
+    """`value` as an int, or ValueError naming `name` unless an integer in [lo, hi)."""
+    if isinstance(value, bool) or not hasattr(value, "__index__"):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    v = int(value.__index__())
+    if v < lo or (hi is not None and v >= hi):
+        rng = f"in [{lo}, {hi})" if hi is not None else f">= {lo}"
+        raise ValueError(f"{name} must be {rng}, got {v}")
+    return v
+
+
 def formation_task(W, robot_dim: int = 2, state_cost_weight: float = 1.0) -> Task:
     """Analytic formation task: J = E(x), q = state_cost_weight * E(x).
 
     Appendix B's running cost has the shape c + a E(x) + b ||u||^2; the state term q is
     proportional to E, the weight only setting how fast the formation is demanded.
+
+    Args:
+        W: (N, N) symmetric, finite, non-negative desired distances (0 = no edge); the
+            team state is then (N robot_dim,).
+        robot_dim: d >= 1.
+        state_cost_weight: finite, >= 0.
+
+    Raises:
+        ValueError: naming the argument (W's shape, symmetry, values; robot_dim; weight).
     """
-    W = np.asarray(W, dtype=float)
+    robot_dim = _index(robot_dim, "robot_dim", lo=1)
+    try:
+        W = np.asarray(W, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"W must be a numeric (N, N) matrix, got {W!r:.60}") from None
+    try:
+        weight = float(state_cost_weight)
+    except (TypeError, ValueError):
+        weight = float("nan")
+    if not (np.isfinite(weight) and weight >= 0):
+        raise ValueError(f"state_cost_weight must be finite and >= 0, got {state_cost_weight!r}")
     if W.ndim != 2 or W.shape[0] != W.shape[1]:
         raise ValueError(f"W must be a square (N, N) matrix, got shape {W.shape}")
     if not np.allclose(W, W.T):
@@ -207,12 +238,26 @@ def go_to_goal_task(
         net_params: parameters passed to `value_fn` (e.g. a Flax network's).
         state_cost_fn: single-robot q (net_params, e) -> scalar; default ||e||^2.
         name: label, default "goal{robot+1}".
+
+    Raises:
+        ValueError: naming the argument: robot not an integer in [0, num_robots),
+            num_robots or robot_dim not an integer >= 1, goal not a numeric (robot_dim,)
+            array, or (when concrete) not finite.
     """
-    if not 0 <= int(robot) < int(num_robots):
-        raise ValueError(f"robot must be in [0, {num_robots}), got {robot}")
-    goal = jnp.asarray(goal)
+    num_robots = _index(num_robots, "num_robots", lo=1)
+    robot_dim = _index(robot_dim, "robot_dim", lo=1)
+    robot = _index(robot, "robot", lo=0, hi=num_robots)
+    try:
+        goal = jnp.asarray(goal)
+    except TypeError:
+        raise ValueError(f"goal must be a numeric ({robot_dim},) array, got {goal!r:.60}") \
+            from None
     if goal.shape != (robot_dim,):
         raise ValueError(f"goal must have shape ({robot_dim},), got {goal.shape}")
+    if not jnp.issubdtype(goal.dtype, jnp.number):
+        raise ValueError(f"goal must be numeric, got dtype {goal.dtype}")
+    if not isinstance(goal, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(goal))):
+        raise ValueError(f"goal must be finite, got {np.asarray(goal).tolist()}")
     params = {"goal": goal, "net": net_params}
     return Task(
         value_fn=RobotRelative(value_fn, int(robot), int(robot_dim)),

@@ -146,3 +146,57 @@ def test_bad_config_raises(kwargs, match):
     base.update(kwargs)
     with pytest.raises(ValueError, match=match):
         ControllerConfig(**base)
+
+
+CONFIG6 = ControllerConfig(single_integrator_team(6), speed_limit=0.5)
+X6 = np.random.default_rng(5).uniform(-2, 2, 12)
+K4 = priority_matrix([[0], [1, 2, 3]], 4, 1e-3)
+
+
+def _wrong_w_tasks():
+    W5 = np.ones((5, 5)) - np.eye(5)  # a 5-robot formation in a 6-robot team
+    return (formation_task(W5),) + hexagon_tasks()[1:]
+
+
+def _robot_beyond_team():
+    return hexagon_tasks()[:3] + (go_to_goal_task(6, [0.0, 0.0], 8),)  # robot 7 of 6
+
+
+@pytest.mark.parametrize("fn", ["prioritized_control", "build_qp", "task_rows"])
+@pytest.mark.parametrize("change, match", [
+    ({"x": X6[:10]}, r"x must have shape \(n,\) = \(12,\)"),
+    ({"x": X6[:, None]}, r"x must have shape"),
+    ({"x": np.arange(12)}, "x must be a floating-point state.*int64"),
+    ({"x": jnp.arange(12, dtype=jnp.int32)}, "x must be a floating-point state.*int32"),
+    ({"tasks": ()}, "tasks must be a non-empty sequence"),
+    ({"tasks": "formation"}, "tasks must be a non-empty sequence"),
+    ({"task_mask": jnp.ones(3)}, r"task_mask must have shape \(M,\) = \(4,\)"),
+    ({"tasks": "wrong W"}, r"tasks\[0\] \('formation'\) cannot be evaluated"),
+    ({"tasks": "robot 6"}, r"tasks\[3\] \('goal7'\) cannot be evaluated"),
+    ({"K": jnp.ones((3, 5))}, r"K must have shape \(R, M\) with M = 4"),
+    ({"K": jnp.ones(4)}, r"K must have shape \(R, M\)"),
+    ({"kappa": jnp.ones(2)}, "kappa must be a scalar"),
+])
+def test_bad_arguments_raise_value_errors_naming_them(fn, change, match):
+    """Before: TypeErrors from deep inside (concatenate, broadcasting, grad of an int)."""
+    args = {"config": CONFIG6, "x": jnp.asarray(X6), "tasks": hexagon_tasks(), "K": K4,
+            "kappa": 10.0, "task_mask": None}
+    if fn == "task_rows" and ("K" in change or "kappa" in change):
+        pytest.skip("task_rows takes no K or kappa")
+    tasks = change.get("tasks")
+    change = {**change, "tasks": {"wrong W": _wrong_w_tasks(), "robot 6": _robot_beyond_team()}
+              .get(tasks, tasks)} if "tasks" in change else change
+    args.update(change)
+    if fn == "task_rows":
+        del args["K"], args["kappa"]
+    f = {"prioritized_control": prioritized_control, "build_qp": build_qp,
+         "task_rows": task_rows}[fn]
+    with pytest.raises(ValueError, match=match):
+        f(**args)
+
+
+def test_shape_checks_also_hold_under_jit():
+    f = jax.jit(lambda x: prioritized_control(CONFIG6, x, hexagon_tasks(), K4, 10.0).u)
+    with pytest.raises(ValueError, match="x must have shape"):
+        f(jnp.zeros(10))
+    assert np.all(np.isfinite(f(jnp.asarray(X6))))

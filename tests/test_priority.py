@@ -43,6 +43,7 @@ def test_single_level_has_no_rows_and_unlisted_tasks_are_free():
         ([[0], [1]], 0.0, r"\(0, 1\)"),
         ([[0], [1.5]], L, "not a task index"),
         ("01", L, "sequence"),
+        ([None], L, r"levels\[0\] must be a task index or a group"),  # was a TypeError
     ],
 )
 def test_bad_specifications_raise(levels, l, match):
@@ -101,3 +102,11 @@ def test_bad_schedules_raise(kwargs, match):
 def test_constant_schedule():
     K, _ = constant_schedule([[0], [1]], 2, L).at(jnp.asarray(100.0))
     np.testing.assert_allclose(K, priority_matrix([[0], [1]], 2, L), rtol=1e-6)
+
+
+def test_num_tasks_must_be_an_integer():
+    for bad in (None, 2.5, "4", True):  # None was a TypeError from int()
+        with pytest.raises(ValueError, match="num_tasks must be a positive integer"):
+            priority_matrix([[0], [1]], bad, 0.1)
+    np.testing.assert_array_equal(priority_matrix(np.array([[0], [1]]), 2, 0.1),
+                                  priority_matrix([[0], [1]], 2, 0.1))

@@ -145,3 +145,21 @@ def test_shared_leaves_give_the_broadcast_batch_result():
                        in_axes=in_axes)
     with pytest.raises(ValueError, match="concrete"):
         jax.jit(lambda s: share_common_leaves(s)[0])(full)
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda sc: sc.replace(x0=jnp.arange(12)), "scenario.x0 must be a floating-point state"),
+    (lambda sc: sc.replace(tasks=(formation_task(np.ones((5, 5)) - np.eye(5)),)
+                           + sc.tasks[1:]), r"tasks\[0\] \('formation'\) cannot be evaluated"),
+    (lambda sc: sc.replace(tasks=sc.tasks[:3] + (go_to_goal_task(6, [0.0, 0.0], 8),)),
+     r"tasks\[3\] \('goal7'\) cannot be evaluated"),
+    (lambda sc: sc.replace(schedule=sc.schedule.replace(task_mask=jnp.ones((3, 5)))),
+     r"scenario.schedule.task_mask must have shape \(3, 4\)"),
+])
+def test_integer_states_and_tasks_for_another_team_raise_before_tracing(change, match):
+    """Before: a TypeError from jax.grad (integer x0) or from broadcasting inside the trace."""
+    sc = scenario()
+    before = _simulate_jit._cache_size()
+    with pytest.raises(ValueError, match=match):
+        simulate(change(sc), CONFIG)
+    assert _simulate_jit._cache_size() == before

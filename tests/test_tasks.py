@@ -65,6 +65,20 @@ def test_moving_a_goal_does_not_recompile():
         (lambda: go_to_goal_task(0, [0.0, 0.0, 1.0], 6), "goal must have shape"),
         (lambda: formation_task(np.ones((2, 3))), "square"),
         (lambda: formation_task(np.array([[0, 1.0], [2.0, 0]])), "symmetric"),
+        # before: silently truncated, or TypeErrors / ValueErrors from int() or jnp.asarray
+        (lambda: go_to_goal_task(1.5, [0.0, 0.0], 6), "robot must be an integer"),
+        (lambda: go_to_goal_task(None, [0.0, 0.0], 6), "robot must be an integer"),
+        (lambda: go_to_goal_task("a", [0.0, 0.0], 6), "robot must be an integer"),
+        (lambda: go_to_goal_task(-1, [0.0, 0.0], 6), r"robot must be in \[0, 6\)"),
+        (lambda: go_to_goal_task(0, [0.0, 0.0], "x"), "num_robots must be an integer"),
+        (lambda: go_to_goal_task(0, "ab", 6), "goal must be a numeric"),
+        (lambda: go_to_goal_task(0, [np.nan, 0.0], 6), "goal must be finite"),
+        (lambda: go_to_goal_task(0, [0.0, 0.0], 6, robot_dim=0), "robot_dim must be >= 1"),
+        (lambda: formation_task("abc"), "W must be a numeric"),
+        (lambda: formation_task(np.ones(6)), "square"),
+        (lambda: formation_task(hexagon_weights(), robot_dim=0), "robot_dim must be >= 1"),
+        (lambda: formation_task(hexagon_weights(), state_cost_weight=-1.0),
+         "state_cost_weight"),
     ],
 )
 def test_bad_task_arguments_raise(make, match):
