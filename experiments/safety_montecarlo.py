@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 
 from prioqp_jax.controller import ControllerConfig  # noqa: E402
 from prioqp_jax.dynamics import single_integrator_team  # noqa: E402
+from prioqp_jax.outputs import output_set  # noqa: E402
 from prioqp_jax.safety import min_pair_distance, safety_constraints  # noqa: E402
 from prioqp_jax.scenarios import random_hexagon_teams  # noqa: E402
 from prioqp_jax.simulate import SimConfig, simulate_batch  # noqa: E402
@@ -68,8 +69,8 @@ def main():
     res = {"with_safety": run(a.teams, a.steps, a.radius, a.chunk, True),
            "without_safety": run(a.teams, a.steps, a.radius, a.chunk, False),
            "arena": ARENA, "jax": jax.__version__, "devices": [str(d) for d in jax.devices()]}
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(res, indent=1))
+    with output_set() as outs:  # replaces a previous result whole or not at all
+        outs.write_text(Path(a.out), json.dumps(res, indent=1))
     print(json.dumps(res, indent=1))
 
 

@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 from prioqp_jax.closed_loop import final_task_loss, params_of  # noqa: E402
+from prioqp_jax.outputs import output_set  # noqa: E402
 from prioqp_jax.priority import constant_schedule  # noqa: E402
 from prioqp_jax.scenarios import HexagonSettings, hexagon_problem  # noqa: E402
 from prioqp_jax.simulate import SimConfig  # noqa: E402
@@ -89,12 +90,10 @@ def main(argv=None) -> int:
     sweep = jax.jit(jax.vmap(lambda k: objective({**pack(p0), "log_kappa": jnp.log(k)})))(grid)
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     result = {"history": history, "kappa_grid": np.asarray(grid).tolist(),
               "objective_on_grid": np.asarray(sweep).tolist(), "compile_s": compile_s,
               "run_s": run_s, "steps": args.steps, "dt": config.dt,
               "weights": np.asarray(weights).tolist()}
-    (out / "tune_kappa.json").write_text(json.dumps(result, indent=1))
 
     import matplotlib
 
@@ -111,7 +110,9 @@ def main(argv=None) -> int:
     ax[1].set_xlabel("kappa")
     ax[1].legend()
     fig.tight_layout()
-    fig.savefig(out / "tune_kappa.png", dpi=120)
+    with output_set() as outs:  # both files, or neither (a previous pair is kept)
+        outs.write_text(out / "tune_kappa.json", json.dumps(result, indent=1))
+        fig.savefig(outs.path(out / "tune_kappa.png"), dpi=120)
     print(f"objective {history[0]['objective']:.5f} -> {history[-1]['objective']:.5f} in "
           f"{args.iters} iterations (compile {compile_s:.1f} s, run {run_s:.1f} s); "
           f"wrote {out / 'tune_kappa.json'}, {out / 'tune_kappa.png'}")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from prioqp_jax.argtypes import output_dir as _output_dir
@@ -167,5 +168,25 @@ def main(argv=None) -> int:
         return 130
 
 
+def console_main() -> None:
+    """The `prioqp` console script: `main`, then exit with its status.
+
+    After Ctrl-C the process ends at once (`os._exit`, streams flushed) instead of running
+    the interpreter's shutdown: an XLA compilation or computation cut short by the
+    interrupt can leave threads behind that crash that shutdown (a segmentation fault
+    instead of exit status 130). The result files were already dealt with by then.
+    """
+    try:
+        code = main()
+    except KeyboardInterrupt:  # before main's own handler was reached (e.g. imports)
+        print("prioqp: interrupted (no result file was written)", file=sys.stderr)
+        code = 130
+    if code == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console_main()
