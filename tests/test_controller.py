@@ -162,8 +162,7 @@ def _robot_beyond_team():
     return hexagon_tasks()[:3] + (go_to_goal_task(6, [0.0, 0.0], 8),)  # robot 7 of 6
 
 
-@pytest.mark.parametrize("fn", ["prioritized_control", "build_qp", "task_rows"])
-@pytest.mark.parametrize("change, match", [
+_BAD_ARGUMENTS = [
     ({"x": X6[:10]}, r"x must have shape \(n,\) = \(12,\)"),
     ({"x": X6[:, None]}, r"x must have shape"),
     ({"x": np.arange(12)}, "x must be a floating-point state.*int64"),
@@ -176,16 +175,21 @@ def _robot_beyond_team():
     ({"K": jnp.ones((3, 5))}, r"K must have shape \(R, M\) with M = 4"),
     ({"K": jnp.ones(4)}, r"K must have shape \(R, M\)"),
     ({"kappa": jnp.ones(2)}, "kappa must be a scalar"),
+]
+
+
+@pytest.mark.parametrize("fn, change, match", [
+    (fn, change, match) for fn in ("prioritized_control", "build_qp", "task_rows")
+    for change, match in _BAD_ARGUMENTS
+    if not (fn == "task_rows" and ("K" in change or "kappa" in change))  # it takes neither
 ])
 def test_bad_arguments_raise_value_errors_naming_them(fn, change, match):
     """Before: TypeErrors from deep inside (concatenate, broadcasting, grad of an int)."""
     args = {"config": CONFIG6, "x": jnp.asarray(X6), "tasks": hexagon_tasks(), "K": K4,
             "kappa": 10.0, "task_mask": None}
-    if fn == "task_rows" and ("K" in change or "kappa" in change):
-        pytest.skip("task_rows takes no K or kappa")
-    tasks = change.get("tasks")
-    change = {**change, "tasks": {"wrong W": _wrong_w_tasks(), "robot 6": _robot_beyond_team()}
-              .get(tasks, tasks)} if "tasks" in change else change
+    named = {"wrong W": _wrong_w_tasks, "robot 6": _robot_beyond_team}
+    if isinstance(change.get("tasks"), str) and change["tasks"] in named:
+        change = {**change, "tasks": named[change["tasks"]]()}
     args.update(change)
     if fn == "task_rows":
         del args["K"], args["kappa"]
