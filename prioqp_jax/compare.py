@@ -6,9 +6,13 @@ Schemes (same tasks, rows, bounds, safety rows and priority stacks; `prioqp_jax.
     weighted       one QP, slacks weighted kappa (1/l)^(levels below the top)
 
 Table, per phase and scheme: every task's error at the end of the phase (formation: worst
-edge error | ||x_i - x_j|| - W_ij |; goal tasks: distance to the goal), its time to converge
-(from the phase start until the error is <= `tol` at every later recorded frame of the phase;
-"-" when it is not within tol at the phase end), and the QP time per control step.
+edge error | ||x_i - x_j|| - W_ij |; goal tasks: distance to the goal), taken from the
+state at the exact step where the phase's stack ends, its time to converge (from the phase
+start until the error is <= `tol` at every later frame of the phase; "-" when it is not
+within tol at the phase end), and the QP time per control step. The rollouts keep a frame
+every `HexagonSettings.switch_record_every` steps (a divisor of `record_every` that makes
+every switch step a frame; `record_every` itself when it divides them); the JSON's `t` and
+`errors` keep one frame in `record_every`.
 
 QP time per step: the jitted single-state controller (rows + every QP it solves, cold
 start) mapped sequentially (`lax.map`) over states recorded in that phase, with that phase's
@@ -19,10 +23,8 @@ deepest stack). Rollout wall times (whole 45 s closed loop, warm-started) are re
 
 from __future__ import annotations
 
-import json
 import platform
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +40,7 @@ from prioqp_jax.baselines import (
     weighted_control,
 )
 from prioqp_jax.controller import prioritized_control
+from prioqp_jax.limits import BASE_BYTES, check_memory
 from prioqp_jax.priority import priority_matrix
 from prioqp_jax.safety import min_pair_distance
 from prioqp_jax.scenarios import (
@@ -47,9 +50,10 @@ from prioqp_jax.scenarios import (
     NUM_ROBOTS,
     TASK_NAMES,
     HexagonSettings,
+    frame_index,
     hexagon_problem,
 )
-from prioqp_jax.simulate import simulate
+from prioqp_jax.simulate import SimConfig, simulate
 from prioqp_jax.tasks import hexagon_weights, worst_edge_error
 
 
@@ -108,6 +112,13 @@ def qp_step_times(scenario, config, states_by_phase, repeats: int = 3) -> dict:
     return out
 
 
+def compare_memory_bytes(settings: HexagonSettings) -> int:
+    """Estimated peak memory of `run_compare` (bytes): 8 KiB per rollout frame (three
+    schemes' trajectories, errors and JSON lists: 3.7 KiB measured) plus the runtime."""
+    frames = settings.num_steps // settings.switch_record_every + 1
+    return BASE_BYTES + 8192 * frames
+
+
 def run_compare(
     settings: HexagonSettings | None = None,
     tol: float = 0.05,
@@ -121,9 +132,23 @@ def run_compare(
         tol: error threshold of the time to converge.
         timing_states: states per phase timed for the QP time per step.
         repeats: timing repeats (best kept).
+
+    Raises:
+        ValueError: the run needs more memory than the machine has.
     """
     settings = HexagonSettings() if settings is None else settings
+    for name, v in (("timing_states", timing_states), ("repeats", repeats)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+    if not 0 < tol < np.inf:
+        raise ValueError(f"tol must be a positive finite number, got {tol!r}")
+    check_memory(compare_memory_bytes(settings),
+                 f"dt={settings.dt} with record_every={settings.record_every}")
     scenario, config = hexagon_problem(settings)
+    every = settings.switch_record_every
+    if every != config.record_every:  # every switch step a frame (module docstring)
+        config = SimConfig(config.controller, config.dt, config.num_steps, record_every=every)
+    keep = slice(None, None, settings.record_every // every)
     dtype = scenario.x0.dtype
     base = BaselineScenario(
         x0=scenario.x0,
@@ -167,7 +192,7 @@ def run_compare(
         err = task_errors(x)
         per_phase = []
         for k, (a, b) in enumerate(phases):
-            i_end = int(np.argmin(np.abs(t - b)))
+            i_end = frame_index(t, b)
             per_phase.append({
                 "phase": k + 1,
                 "final_error": err[i_end].tolist(),
@@ -178,8 +203,8 @@ def run_compare(
         pos = x[:, : 2 * NUM_ROBOTS].reshape(len(x), NUM_ROBOTS, 2)
         result["schemes"][s] = {
             "phases": per_phase,
-            "t": t.tolist(),
-            "errors": err.tolist(),
+            "t": t[keep].tolist(),
+            "errors": err[keep].tolist(),
             "failed_steps": int(traj.failed_steps),
             "max_qp_iterations": int(traj.max_iterations),
             "min_pair_distance_frames": float(min_pair_distance(pos).min()),
@@ -189,7 +214,8 @@ def run_compare(
     result["settings"] = {
         "value_functions": settings.value_functions, "l": settings.l, "kappa": settings.kappa,
         "dt": settings.dt, "speed_limit": settings.speed_limit,
-        "record_every": settings.record_every, "safety_radius": settings.safety_radius,
+        "record_every": settings.record_every, "rollout_record_every": every,
+        "safety_radius": settings.safety_radius,
         "robot": settings.robot, "num_steps": settings.num_steps,
         "timing_states_per_phase": timing_states, "repeats": repeats, "dtype": str(dtype),
     }
@@ -234,24 +260,24 @@ def markdown_table(result: dict) -> str:
 
 def _cmd_compare(args) -> int:
     from prioqp_jax import plotting
+    from prioqp_jax.outputs import check_output_dir, output_set
 
     settings = HexagonSettings(
         value_functions=args.value_functions, l=args.l, kappa=args.kappa, dt=args.dt,
         speed_limit=args.speed_limit, record_every=args.record_every,
         safety_radius=args.safety_radius, robot=args.robot,
     )
-    if args.timing_states < 1 or args.repeats < 1:
-        raise ValueError("--timing-states and --repeats must be >= 1")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    check_memory(compare_memory_bytes(settings),
+                 f"--dt {args.dt} with --record-every {args.record_every}")
+    out = check_output_dir(args.out)
     print(f"compare: hexagon ({settings.num_steps} steps, {settings.robot}) under "
           f"{', '.join(SCHEMES)} ...", flush=True)
     result = run_compare(settings, timing_states=args.timing_states, repeats=args.repeats)
-    with open(out / "compare.json", "w") as f:
-        json.dump(result, f)
     table = markdown_table(result)
-    (out / "compare.md").write_text(table)
-    plotting.compare_errors(result, out / "compare.png")
+    with output_set() as outs:
+        outs.write_json(out / "compare.json", result)
+        outs.write_text(out / "compare.md", table)
+        plotting.compare_errors(result, outs.path(out / "compare.png"))
     print(table)
     print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}, {out / 'compare.png'}")
     return 0
@@ -259,9 +285,13 @@ def _cmd_compare(args) -> int:
 
 def add_subcommands(subparsers) -> None:
     """Register `prioqp compare` (called by `prioqp_jax.cli`)."""
+    from prioqp_jax.argtypes import output_dir as _output_dir
     from prioqp_jax.argtypes import positive_float as _positive_float
     from prioqp_jax.argtypes import positive_int as _positive_int
-    from prioqp_jax.argtypes import unit_interval as _unit_interval
+    from prioqp_jax.argtypes import repeats as _repeats
+    from prioqp_jax.argtypes import slack_ratio as _slack_ratio
+    from prioqp_jax.argtypes import slack_weight as _slack_weight
+    from prioqp_jax.argtypes import speed_bound as _speed_bound
 
     p = subparsers.add_parser(
         "compare",
@@ -273,14 +303,18 @@ def add_subcommands(subparsers) -> None:
             "time to converge, QP time per step) and DIR/compare.png."
         ),
     )
-    p.add_argument("--out", required=True, help="output directory (created if missing)")
+    p.add_argument("--out", required=True, type=_output_dir,
+                   help="output directory (created if missing)")
     p.add_argument("--value-functions", choices=("learned", "analytic"), default=None,
                    help="task value functions (default: learned when shipped)")
-    p.add_argument("--l", type=_unit_interval, default=1e-3, help="slack ratio l (default 1e-3)")
-    p.add_argument("--kappa", type=_positive_float, default=10.0, help="slack weight (default 10)")
-    p.add_argument("--dt", type=_positive_float, default=1e-3, help="step in s (default 1e-3)")
-    p.add_argument("--speed-limit", type=_positive_float, default=0.5,
-                   help="per-component speed bound (default 0.5)")
+    p.add_argument("--l", type=_slack_ratio, default=1e-3,
+                   help="slack ratio l in [1e-6, 0.5] (default 1e-3)")
+    p.add_argument("--kappa", type=_slack_weight, default=10.0,
+                   help="slack weight in [1e-2, 1e4] (default 10)")
+    p.add_argument("--dt", type=_positive_float, default=1e-3,
+                   help="step in s, at most 0.1; must divide 15, 30 and 45 s (default 1e-3)")
+    p.add_argument("--speed-limit", type=_speed_bound, default=0.5,
+                   help="per-component speed bound in [1e-3, 1e3] (default 0.5)")
     p.add_argument("--record-every", type=_positive_int, default=50,
                    help="steps between recorded frames (default 50)")
     p.add_argument("--safety-radius", type=_positive_float, default=None, metavar="R",
@@ -289,6 +323,6 @@ def add_subcommands(subparsers) -> None:
                    default="single-integrator", help="robot model (default single-integrator)")
     p.add_argument("--timing-states", type=_positive_int, default=32,
                    help="states per phase timed for the QP time per step (default 32)")
-    p.add_argument("--repeats", type=_positive_int, default=3,
-                   help="timing repeats, best kept (default 3)")
+    p.add_argument("--repeats", type=_repeats, default=3,
+                   help="timing repeats, best kept, at most 1000 (default 3)")
     p.set_defaults(func=_cmd_compare)

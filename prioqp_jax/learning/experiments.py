@@ -19,7 +19,6 @@ sigma = ||L_f1 J||^2 / 2 - L_f0 J).
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -36,7 +35,9 @@ from prioqp_jax.learning.problems import (
     hexagon_shape,
     setup_for,
 )
+from prioqp_jax.limits import BASE_BYTES, check_memory, check_seed
 from prioqp_jax.lqr import double_integrator_lqr
+from prioqp_jax.outputs import output_set
 
 Array = jnp.ndarray
 
@@ -214,12 +215,28 @@ def configure(name: str, seed: int | None = None, iterations: int | None = None,
     su = setup_for(name)
     kw = dict(fvi_kw)
     if seed is not None:
-        kw["seed"] = int(seed)
+        kw["seed"] = check_seed(seed)
     if iterations is not None:
         if int(iterations) < 1:
             raise ValueError(f"--epochs must be >= 1, got {iterations}")
         kw["iterations"] = int(iterations)
     return dataclasses.replace(su, fvi=dataclasses.replace(su.fvi, **kw)) if kw else su
+
+
+def training_memory_bytes(su: LearningSetup) -> int:
+    """Estimated peak memory of training `su` (bytes), from its sizes alone.
+
+    8 KiB per state of the FVI batch (XLA's memory analysis of one iteration: 0.5, 1.1 and
+    3.8 KiB per state for the double integrator, go-to-goal and the formation at batch
+    8,192), 1 KiB per iteration (the history and its JSON), plus the runtime.
+    """
+    return BASE_BYTES + 8192 * int(su.fvi.batch_size) + 1024 * int(su.fvi.iterations)
+
+
+def check_training_memory(su: LearningSetup, what: str | None = None) -> None:
+    """ValueError (with the estimate) if training `su` cannot fit in this machine's memory."""
+    what = what or f"batch_size={su.fvi.batch_size} with iterations={su.fvi.iterations}"
+    check_memory(training_memory_bytes(su), what)
 
 
 def train_setup(su: LearningSetup, progress=True, snapshot_at=()) -> FVIResult:
@@ -246,16 +263,20 @@ def train_task(
     seed: int | None = None,
     iterations: int | None = None,
     progress: bool = True,
+    outputs=None,
     **fvi_kw,
 ) -> dict:
     """Train one paper task, evaluate it, and write checkpoint + header JSON + plot.
+
+    The three files are written all or nothing (`prioqp_jax.outputs`); pass `outputs` (an
+    `OutputSet`) to make them part of a larger result set that its owner commits.
 
     Returns:
         summary dict: task, files, wall_time_s, final_bellman_residual, evaluation.
     """
     su = configure(name, seed, iterations, **fvi_kw)
+    check_training_memory(su)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     res = train_setup(su, progress=progress)
     evaluation = evaluate(su, res.params)
     metrics = {
@@ -265,17 +286,19 @@ def train_task(
         "evaluation": evaluation,
         "history": {k: v for k, v in res.history.items()},
     }
-    ckpt = save_checkpoint(
-        out / f"{name}.msgpack",
-        su.net,
-        res.params,
-        task=name,
-        input_dim=_input_dim(su),
-        fvi=su.fvi.to_dict(),
-        cost=su.cost,
-        metrics=metrics,
-    )
-    plot_training(res.history, out / f"{name}_training.png", f"FVI: {name}")
+    with output_set(outputs) as outs:
+        ckpt = save_checkpoint(
+            out / f"{name}.msgpack",
+            su.net,
+            res.params,
+            task=name,
+            input_dim=_input_dim(su),
+            fvi=su.fvi.to_dict(),
+            cost=su.cost,
+            metrics=metrics,
+            outputs=outs,
+        )
+        plot_training(res.history, outs.path(out / f"{name}_training.png"), f"FVI: {name}")
     return {
         "task": name,
         "checkpoint": str(ckpt),
@@ -307,6 +330,7 @@ def run_double_integrator(
     dt: float = 0.01,
     progress: bool = True,
     plot: bool = True,
+    outputs=None,
     **fvi_kw,
 ) -> dict:
     """Appendix A (Fig. 3): LQR vs min-norm (V = x'Px, V = learned J) vs the greedy policy.
@@ -315,13 +339,16 @@ def run_double_integrator(
     `record_epochs`; `fvi_kw` override FVIConfig fields), simulates every controller
     from x0 with RK4 (step dt), and writes
     ``double_integrator.json`` (keys t, lqr, min_norm_exact, min_norm_learned, rl_policy,
-    metrics, ...) and ``double_integrator.png`` to out_dir.
+    metrics, ...), ``double_integrator.png`` and ``double_integrator_training.png`` to
+    out_dir, all or nothing (`prioqp_jax.outputs`; pass `outputs`, an `OutputSet`, to add
+    them to a larger result set that its owner commits).
 
     Returns:
         the JSON dict.
     """
     fl = _float()
     su = configure("double-integrator", seed, iterations, **fvi_kw)
+    check_training_memory(su)
     epochs = sorted({int(e) for e in record_epochs if 1 <= int(e) <= su.fvi.iterations})
     if su.fvi.iterations not in epochs:
         epochs.append(su.fvi.iterations)
@@ -400,11 +427,12 @@ def run_double_integrator(
         "fvi": su.fvi.to_dict(),
     }
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "double_integrator.json").write_text(json.dumps(result))
-    if plot:
-        plot_double_integrator(result, out / "double_integrator.png")
-        plot_training(res.history, out / "double_integrator_training.png", "FVI: double integrator")
+    with output_set(outputs) as outs:
+        outs.write_json(out / "double_integrator.json", result)
+        if plot:
+            plot_double_integrator(result, outs.path(out / "double_integrator.png"))
+            plot_training(res.history, outs.path(out / "double_integrator_training.png"),
+                          "FVI: double integrator")
     return result
 
 
@@ -449,8 +477,13 @@ def plot_double_integrator(result: dict, path):
 
 
 def train_all(out_dir, seed: int = 0, progress: bool = True) -> dict:
-    """Train every paper task into out_dir; returns {name: summary} with a total time."""
+    """Train every paper task into out_dir; returns {name: summary} with a total time.
+
+    The files of all tasks are written together at the end, all or nothing.
+    """
     t0 = time.perf_counter()
-    out = {name: train_task(name, out_dir, seed=seed, progress=progress) for name in TASK_NAMES}
+    with output_set() as outs:
+        out = {name: train_task(name, out_dir, seed=seed, progress=progress, outputs=outs)
+               for name in TASK_NAMES}
     out["total_wall_time_s"] = time.perf_counter() - t0
     return out
