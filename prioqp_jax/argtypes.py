@@ -121,5 +121,5 @@ def output_dir(text: str) -> str:
 slack_ratio = bounded_float(1e-6, 0.5, "the range the QP solver is tested on")
 slack_weight = bounded_float(1e-2, 1e4, "the range the QP solver is tested on")
 speed_bound = bounded_float(1e-3, 1e3, "units per second")
-qp_tolerance = bounded_float(1e-14, 1e-3, "a scaled KKT tolerance float64 can reach")
+qp_tolerance = bounded_float(1e-14, 0.1, "a relative KKT tolerance (float32 needs >= 1.2e-6)")
 repeats = int_at_most(1000)

@@ -1,16 +1,16 @@
 """Two classical alternatives to the paper's K-matrix prioritization, in the same API.
 
-Both take the same tasks, the same rows (`controller.build_qp`: task rows from autodiff,
-speed limits, hard safety rows) and the same priority stacks (levels of task indices,
-highest first) as `controller.prioritized_control`; only the way priorities are enforced
-differs. With z = [u (m,), delta (M,)] and task rows a_i u - delta_i <= b_i:
+Both take the same tasks, the same rows and bounds (`controller.build_qp`: task rows from
+autodiff, hard safety rows, the speed limit as bounds) and the same priority stacks (levels
+of task indices, highest first) as `controller.prioritized_control`; only the way priorities
+are enforced differs. With z = [u (m,), delta (M,)] and task rows a_i u - delta_i <= b_i:
 
 Strict lexicographic (hierarchical) control, one QP per level k = 1..L in sequence,
 
     level k:  minimize    ||delta_{L_k}||^2 + rho ||u||^2
               subject to  a_i u - delta_i <= b_i                         for i in L_k
                           a_i u <= b_i + delta_i^* + tol (1 + |delta_i^*|)  for i in L_1 .. L_{k-1}
-                          hard rows (speed limits, safety)
+                          hard rows (safety), bounds (speed limits)
 
 (delta_i^* the optimum found at task i's own level; rho a small regularization that keeps
 the Hessian positive definite; lower levels' rows are left out), then one last QP
@@ -180,8 +180,8 @@ def _base_qp(config, x, tasks, kappa, task_mask):
 
 
 def _solve(config, qp_P, qp, G, h, init):
-    return solve_qp(qp_P, qp.q, G, h, method=config.solver_method, init=init,
-                    **dict(config.solver_options))
+    return solve_qp(qp_P, qp.q, G, h, lb=qp.lb, ub=qp.ub, method=config.solver_method,
+                    init=init, **dict(config.solver_options))
 
 
 def weighted_control(
@@ -260,7 +260,7 @@ def lexicographic_control(
     held_before = jnp.minimum(held_before, 1.0)  # (L+1, M): levels above stage k
     u_weight = jnp.concatenate([jnp.full((L,), reg, dtype), jnp.ones((1,), dtype)])
     G_task, h_task = qp.G[:M], qp.h[:M]  # [a, -I], b
-    G_rest, h_rest = qp.G[M:], qp.h[M:]  # zero K row, speed limits, hard safety rows
+    G_rest, h_rest = qp.G[M:], qp.h[M:]  # zero K row, hard safety rows (bounds stay bounds)
     a = G_task[:, :m]
     eye = jnp.eye(M, dtype=dtype)
 
@@ -278,8 +278,8 @@ def lexicographic_control(
         G = jnp.concatenate([G_t, G_rest])
         h = jnp.concatenate([h_t, h_rest])
         P = 2.0 * jnp.concatenate([jnp.broadcast_to(uw, (m,)), jnp.ones((M,), dtype)])
-        sol = solve_qp(P, jnp.zeros_like(P), G, h, method=config.solver_method,
-                       init=warm, **dict(config.solver_options))
+        sol = solve_qp(P, jnp.zeros_like(P), G, h, lb=qp.lb, ub=qp.ub,
+                       method=config.solver_method, init=warm, **dict(config.solver_options))
         dstar = jnp.where(cur > 0, sol.z[m:], dstar)
         return dstar, sol
 

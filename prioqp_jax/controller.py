@@ -6,7 +6,7 @@ control step solves, over z = [u (m,), delta (M,)],
     minimize    ||u||^2 + kappa ||delta||^2
     subject to  (1/lambda_i) (L_f0 J_i + L_f1 J_i u + sigma_i) <= delta_i    (task rows)
                 K delta >= 0                                                  (priorities)
-                -v_max <= u_k <= v_max                                        (optional)
+                -v_max <= u_k <= v_max          (optional; bounds, not rows, in the QP)
                 a_s u <= b_s          (optional hard rows, `safety`: CBFs, input bounds)
 
 with L_f0 J_i = dJ_i/dx f0(x), L_f1 J_i = dJ_i/dx f1(x) (jax autodiff) and the modified
@@ -57,8 +57,8 @@ class ControllerConfig:
 
     Attributes:
         dynamics: the control-affine system.
-        speed_limit: v_max bound on every input component |u_k| <= v_max (2 m rows), or
-            None for unbounded inputs.
+        speed_limit: v_max bound on every input component |u_k| <= v_max (a bound of the
+            QP's variables, not a row), or None for unbounded inputs.
         normalize_rows: scale each task row by ||L_f1 J_i|| (see the module docstring).
         row_eps: floor on the row norm used in that scaling, so a task sitting exactly at
             its goal (grad J = 0) gives the harmless row 0 <= delta_i.
@@ -68,8 +68,9 @@ class ControllerConfig:
         solver_options: extra keyword arguments for `solve_qp`, as a tuple of pairs.
         safety: optional hashable object with ``rows(dynamics, x) -> (a (S, m), b (S,))``
             (e.g. `prioqp_jax.safety.HardConstraints`): rows a u <= b that enter the QP
-            with no slack, above every task, so no priority stack can trade them away.
-            None (default) adds nothing.
+            with no slack, above every task, so no priority stack can trade them away;
+            and optionally ``input_bounds(dynamics, x) -> (lo (m,), hi (m,))`` (or
+            ``(None, None)``), bounds on u kept as bounds. None (default) adds nothing.
     """
 
     dynamics: ControlAffine
@@ -117,19 +118,24 @@ class TaskRows(NamedTuple):
 
 
 class QPProblem(NamedTuple):
-    """One controller QP in `solve_qp` form: min 1/2 z'Pz + q'z s.t. G z <= h.
+    """One controller QP in `solve_qp` form: min 1/2 z'Pz + q'z s.t. G z <= h,
+    lb <= z <= ub.
 
     Attributes:
         P: (m + M,) diagonal Hessian 2 [1 .. 1, kappa .. kappa].
         q: (m + M,) zeros.
-        G: (M + R + 2m*[speed limit] + S*[safety], m + M) stacked rows.
+        G: (M + R + S*[safety rows], m + M) stacked rows: tasks, priorities, hard rows.
         h: matching right-hand side.
+        lb, ub: (m + M,) bounds (the speed limit and any input box on u; -inf / +inf on
+            the slacks), or None when the controller bounds nothing.
     """
 
     P: Array
     q: Array
     G: Array
     h: Array
+    lb: Array | None = None
+    ub: Array | None = None
 
 
 class ControlOutput(NamedTuple):
@@ -334,11 +340,6 @@ def build_qp(
         jnp.concatenate([jnp.zeros((R, m), dtype), -K], axis=1),
     ]
     rhs = [rows.b, jnp.zeros(R, dtype)]
-    if config.speed_limit is not None:
-        eye = jnp.eye(m, dtype=dtype)
-        zeros = jnp.zeros((m, M), dtype)
-        blocks += [jnp.concatenate([eye, zeros], 1), jnp.concatenate([-eye, zeros], 1)]
-        rhs += [jnp.full(2 * m, config.speed_limit, dtype)]
     if config.safety is not None:
         hard = config.safety.rows(config.dynamics, x)
         a_s = jnp.asarray(hard.a, dtype)
@@ -347,7 +348,29 @@ def build_qp(
         rhs += [jnp.asarray(hard.b, dtype)]
     G = jnp.concatenate(blocks, axis=0)
     h = jnp.concatenate(rhs)
-    return QPProblem(P=P, q=jnp.zeros(m + M, dtype), G=G, h=h), rows
+    lb, ub = input_bounds(config, x)
+    if lb is not None:  # bounds on u as bounds (no dual rows); the slacks are free
+        free = jnp.full((M,), jnp.inf, dtype)
+        lb = jnp.concatenate([lb.astype(dtype), -free])
+        ub = jnp.concatenate([ub.astype(dtype), free])
+    return QPProblem(P=P, q=jnp.zeros(m + M, dtype), G=G, h=h, lb=lb, ub=ub), rows
+
+
+def input_bounds(config: ControllerConfig, x: Array):
+    """``(lo (m,), hi (m,))`` bounds on the input from the speed limit and any input box of
+    ``config.safety`` (the tighter of them), or ``(None, None)`` when there are none."""
+    m = config.dynamics.control_dim
+    lo = hi = None
+    if config.speed_limit is not None:
+        hi = jnp.full((m,), config.speed_limit, x.dtype)
+        lo = -hi
+    box = getattr(config.safety, "input_bounds", None)
+    if box is not None:
+        bl, bh = box(config.dynamics, x)
+        if bl is not None:
+            lo = bl if lo is None else jnp.maximum(lo, bl)
+            hi = bh if hi is None else jnp.minimum(hi, bh)
+    return lo, hi
 
 
 def prioritized_control(
@@ -381,15 +404,8 @@ def prioritized_control(
     """
     check_control_args(config, x, tasks, K, kappa, task_mask)
     qp, rows = build_qp(config, x, tasks, K, kappa, task_mask)
-    sol = solve_qp(
-        qp.P,
-        qp.q,
-        qp.G,
-        qp.h,
-        method=config.solver_method,
-        init=init,
-        **dict(config.solver_options),
-    )
+    sol = solve_qp(qp.P, qp.q, qp.G, qp.h, lb=qp.lb, ub=qp.ub, method=config.solver_method,
+                   init=init, **dict(config.solver_options))
     m = config.dynamics.control_dim
     return ControlOutput(
         u=sol.z[:m], delta=sol.z[m:], values=rows.values, status=sol.status, qp=sol

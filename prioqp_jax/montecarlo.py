@@ -98,11 +98,9 @@ class MonteCarloSettings:
         kappa_range, l_range: log-uniform ranges of kappa and l.
         speed_limit: per-component speed bound (the rate limit is set equal to it).
         tolerance: relative convergence tolerance on ||K J(T)|| / ||K J(0)||.
-        qp_tol: the QP solver's scaled KKT tolerance (``solve_qp(tol=...)``). None: 1e-11
-            in float64 (near the goals, stacks whose slacks reach 1/l^levels leave KKT
-            errors of a few 1e-11 although the solution agrees with DAQP to 5e-10, which
-            the solver's stricter default, 1e-13, chosen for its 1e-8 agreement tests,
-            reports as INACCURATE), the solver's default in float32.
+        qp_tol: what a QP step's SOLVED promises (``solve_qp(tol=...)``: the largest
+            relative KKT violation of its point). None: the solver's default
+            (``prioqp_jax.qp.default_tol``: 1e-9 in float64, 1e-4 in float32).
         seed: PRNG seed (the same seed gives the same teams in both modes, except goals).
         dtype: "float32" or "float64".
     """
@@ -148,8 +146,13 @@ class MonteCarloSettings:
             raise ValueError(f"speed_limit must be positive, got {self.speed_limit}")
         if not 0 < self.tolerance < 1:
             raise ValueError(f"tolerance must be in (0, 1), got {self.tolerance}")
-        if self.qp_tol is not None and not 0 < self.qp_tol < 1:
-            raise ValueError(f"qp_tol must be in (0, 1) or None, got {self.qp_tol}")
+        if self.qp_tol is not None:
+            from prioqp_jax.qp.validate import validate_tol
+
+            try:
+                validate_tol(self.qp_tol, jnp.dtype(self.dtype))
+            except ValueError as e:
+                raise ValueError(f"qp_tol: {e}") from None
         check_seed(self.seed)
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
@@ -172,9 +175,7 @@ class MonteCarloSettings:
     @property
     def solver_tol(self) -> float | None:
         """The QP tolerance used (None: the solver's default)."""
-        if self.qp_tol is not None:
-            return float(self.qp_tol)
-        return 1e-11 if self.dtype == "float64" else None
+        return None if self.qp_tol is None else float(self.qp_tol)
 
     def sim_config(self) -> SimConfig:
         controller = ControllerConfig(
@@ -504,8 +505,9 @@ def add_subcommands(subparsers) -> None:
     p.add_argument("--tolerance", type=_unit_interval, default=1e-2,
                    help="relative tolerance on ||KJ(T)||/||KJ(0)|| (default 1e-2)")
     p.add_argument("--qp-tol", type=_qp_tolerance, default=None,
-                   help="QP scaled KKT tolerance in [1e-14, 1e-3] (default 1e-11 in float64, "
-                        "the solver's default in float32)")
+                   help="what a QP step's SOLVED promises: its largest relative KKT "
+                        "violation, in [1e-14, 0.1] (default 1e-9 in float64, "
+                        "1e-4 in float32)")
     p.add_argument("--seed", type=_seed, default=0,
                    help="PRNG seed in [0, 2**63 - 1] (default 0)")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float64",

@@ -1,7 +1,8 @@
 """Hard constraint rows for the controller QP: control barrier functions and input bounds.
 
 Every object here produces rows ``a u <= b`` that enter the prioritized QP *with no slack*
-(`ControllerConfig.safety`), above every task: no priority stack can trade them away.
+(`ControllerConfig.safety`), above every task: no priority stack can trade them away, or
+(`InputBox`) bounds ``lo <= u <= hi`` that the QP keeps as bounds of its variables.
 
 Control barrier functions (CBFs). For a safe set {x : h(x) >= 0} and the dynamics
 x' = f0(x) + f1(x) u, the CBF condition with the linear class-K function alpha(h) = gamma h,
@@ -151,7 +152,8 @@ class ArenaCBF:
 
 @dataclass(frozen=True)
 class InputBox:
-    """Per-component input bounds |u_k| <= bound_k (e.g. v_max and omega_max of unicycles).
+    """Per-component input bounds |u_k| <= bound_k (e.g. v_max and omega_max of unicycles),
+    handed to the QP as bounds of its variables (no rows).
 
     Attributes:
         bounds: (m,) positive bounds, as a tuple.
@@ -165,13 +167,13 @@ class InputBox:
             raise ValueError(f"bounds must be a non-empty tuple of positive numbers, got {b}")
         object.__setattr__(self, "bounds", tuple(b.tolist()))
 
-    def rows(self, dynamics, x: Array) -> HardRows:
+    def input_bounds(self, dynamics, x: Array) -> tuple[Array, Array]:
+        """``(lo (m,), hi (m,))`` = ``(-bounds, bounds)``."""
         m = len(self.bounds)
         if m != dynamics.control_dim:
             raise ValueError(f"InputBox has {m} bounds, the dynamics {dynamics.control_dim} inputs")
-        eye = jnp.eye(m, dtype=x.dtype)
         b = jnp.asarray(self.bounds, x.dtype)
-        return HardRows(a=jnp.concatenate([eye, -eye]), b=jnp.concatenate([b, b]))
+        return -b, b
 
 
 @dataclass(frozen=True)
@@ -189,18 +191,32 @@ class HardConstraints:
     def __post_init__(self):
         object.__setattr__(self, "parts", tuple(self.parts))
         for p in self.parts:
-            if not callable(getattr(p, "rows", None)):
-                raise ValueError(f"every part needs a rows(dynamics, x) method, got {p!r}")
+            if not (callable(getattr(p, "rows", None))
+                    or callable(getattr(p, "input_bounds", None))):
+                raise ValueError(f"every part needs a rows(dynamics, x) or an "
+                                 f"input_bounds(dynamics, x) method, got {p!r}")
 
     def rows(self, dynamics, x: Array) -> HardRows:
         """All parts' rows stacked: a (S, m), b (S,)."""
         m = dynamics.control_dim
-        if not self.parts:
+        rows = [p.rows(dynamics, x) for p in self.parts if callable(getattr(p, "rows", None))]
+        if not rows:
             return HardRows(a=jnp.zeros((0, m), x.dtype), b=jnp.zeros((0,), x.dtype))
-        rows = [p.rows(dynamics, x) for p in self.parts]
         return HardRows(
             a=jnp.concatenate([r.a for r in rows]), b=jnp.concatenate([r.b for r in rows])
         )
+
+    def input_bounds(self, dynamics, x: Array):
+        """The tightest ``(lo (m,), hi (m,))`` over the parts that bound the input, or
+        ``(None, None)``."""
+        lo = hi = None
+        for p in self.parts:
+            fn = getattr(p, "input_bounds", None)
+            if callable(fn):
+                pl, ph = fn(dynamics, x)
+                lo = pl if lo is None else jnp.maximum(lo, pl)
+                hi = ph if hi is None else jnp.minimum(hi, ph)
+        return lo, hi
 
 
 def safety_constraints(

@@ -4,6 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import quadprog
+from hand_reference import qp_rows_with_bounds
 
 from prioqp_jax.baselines import (
     BaselineScenario,
@@ -99,7 +100,7 @@ def test_weighted_matches_quadprog_with_hand_weights():
         out = weighted_control(CONFIG, x, tasks, lev, 1e-3, kappa)
         qp, _ = build_qp(CONFIG, x, tasks, jnp.zeros((1, 4)), kappa)
         P = np.concatenate([2 * np.ones(12), 2 * kappa * w])
-        z = qp_min(np.diag(P), np.asarray(qp.G), np.asarray(qp.h))
+        z = qp_min(np.diag(P), *qp_rows_with_bounds(qp))
         assert int(out.status) == 0
         np.testing.assert_allclose(np.concatenate([out.u, out.delta]), z, atol=1e-7)
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import quadprog
-from hand_reference import formation_energy_and_gradient
+from hand_reference import formation_energy_and_gradient, qp_rows_with_bounds
 
 from prioqp_jax.controller import ControllerConfig, build_qp, prioritized_control, task_rows
 from prioqp_jax.dynamics import double_integrator, single_integrator_team
@@ -83,8 +83,11 @@ def test_control_solves_the_qp(levels, speed_limit):
         x = jnp.asarray(rng.uniform(-2, 2, size=12))
         out = prioritized_control(config, x, tasks, K, 10.0)
         qp, _ = build_qp(config, x, tasks, K, 10.0)
-        z = quadprog_solve(np.asarray(qp.P), np.asarray(qp.G), np.asarray(qp.h))
+        z = quadprog_solve(np.asarray(qp.P), *qp_rows_with_bounds(qp))
         assert int(out.status) == 0
+        # the speed limit is a bound of the QP's variables, not rows
+        assert qp.G.shape[0] == 4 + K.shape[0]
+        assert (qp.lb is None) == (speed_limit is None)
         np.testing.assert_allclose(np.concatenate([out.u, out.delta]), z,
                                    atol=1e-7 * max(1.0, np.abs(z).max()))
         # the priorities hold at the solution

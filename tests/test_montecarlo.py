@@ -86,13 +86,13 @@ def test_build_scenarios_batches_team_data():
 
 
 def test_qp_tolerance_setting():
-    assert MonteCarloSettings().solver_tol == 1e-11  # float64 default (see its docstring)
-    assert MonteCarloSettings(dtype="float32").solver_tol is None
+    assert MonteCarloSettings().solver_tol is None  # the solver's default
     assert MonteCarloSettings(qp_tol=1e-9).solver_tol == 1e-9
-    opts = dict(MonteCarloSettings().sim_config().controller.solver_options)
-    assert opts == {"tol": 1e-11}
-    with pytest.raises(ValueError, match="qp_tol"):
-        MonteCarloSettings(qp_tol=2.0)
+    opts = dict(MonteCarloSettings(qp_tol=1e-8).sim_config().controller.solver_options)
+    assert opts == {"tol": 1e-8}
+    for bad in (2.0, 0.5, 1e-7):  # (1e-7: below 10 float32 ulps)
+        with pytest.raises(ValueError, match="qp_tol"):
+            MonteCarloSettings(qp_tol=bad, dtype="float32")
 
 
 @pytest.mark.parametrize("argv", [["--teams", "0"], ["--tolerance", "2"], ["--mode", "x"],

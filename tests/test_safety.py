@@ -4,6 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import quadprog
+from hand_reference import qp_rows_with_bounds
 
 from prioqp_jax.controller import ControllerConfig, build_qp, prioritized_control
 from prioqp_jax.dynamics import single_integrator_team, unicycle_team
@@ -79,7 +80,7 @@ def test_controller_with_hard_rows_solves_the_qp_and_keeps_them():
         x = jnp.asarray(x)
         out = prioritized_control(config, x, tasks, K, 10.0)
         qp, _ = build_qp(config, x, tasks, K, 10.0)
-        G, h = np.asarray(qp.G), np.asarray(qp.h)
+        G, h = qp_rows_with_bounds(qp)
         z = quadprog.solve_qp(np.diag(np.asarray(qp.P)), np.zeros(G.shape[1]), -G.T, -h, 0)[0]
         np.testing.assert_allclose(np.concatenate([out.u, out.delta]), z, atol=1e-7)
         hard = safety.rows(config.dynamics, x)

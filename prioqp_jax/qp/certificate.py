@@ -37,10 +37,15 @@ def kkt_residual(P, q, G, h, A, b, lb, ub, z, y_ineq, y_eq, y_lb, y_ub, *, bound
     bound terms of a problem without bounds.
     """
     zinf = jnp.max(jnp.abs(z), initial=0.0)
-    Pz = P * z if P.ndim == 1 else P @ z
+    if P.ndim == 1:
+        Pz = P * z
+        Pz_terms = jnp.abs(Pz)
+    else:  # (the terms' magnitudes: P z itself may cancel to ~0)
+        Pz = P @ z
+        Pz_terms = jnp.abs(P) @ jnp.abs(z)
     Gn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
     stat = Pz + q + G.T @ y_ineq
-    scale = jnp.maximum(jnp.max(jnp.abs(Pz), initial=0.0), jnp.max(jnp.abs(q), initial=0.0))
+    scale = jnp.maximum(jnp.max(Pz_terms, initial=0.0), jnp.max(jnp.abs(q), initial=0.0))
     scale = jnp.maximum(scale, jnp.max(Gn * jnp.abs(y_ineq), initial=0.0))
     parts = []
     if A.shape[0]:

@@ -79,6 +79,7 @@ class _Loop(NamedTuple):
     center: jax.Array  # (B, n) proximal centres
     last_move: jax.Array  # (B,) length of the last proximal step
     outer: jax.Array  # (B,) proximal steps taken
+    spent: jax.Array  # (B,) iterations of the finished proximal steps
     unbounded: jax.Array  # (B,) bool
 
 
@@ -127,19 +128,25 @@ def batched_solve(data: LaneData, init: QPSolution | None, s: SolveSettings) -> 
                  & (lanes.residual > s.tol) & (move > 0))
         out_of_steps = again & (st.outer + 1 >= s.prox_steps)
         again = again & ~out_of_steps
+        # (each proximal step gets the whole iteration budget)
+        spent = st.spent + jnp.where(again, lanes.iterations, 0)
         lanes = lanes._replace(
             z=jnp.where(unbounded[:, None], ray, lanes.z),
             converged=lanes.converged & ~out_of_steps,
+            iterations=jnp.where(again, 0, lanes.iterations),
             stage=jnp.where(again, Stage.FAST, lanes.stage).astype(jnp.int32))
         return _Loop(lanes, jnp.where(again[:, None], lanes.z, st.center),
                      jnp.where(moved, move, st.last_move),
-                     st.outer + (moved & again).astype(jnp.int32), st.unbounded | unbounded)
+                     st.outer + (moved & again).astype(jnp.int32), spent,
+                     st.unbounded | unbounded)
 
-    st = _Loop(lanes, center, jnp.full((B,), jnp.inf, dtype), jnp.zeros((B,), jnp.int32),
+    zeros = jnp.zeros((B,), jnp.int32)
+    st = _Loop(lanes, center, jnp.full((B,), jnp.inf, dtype), zeros, zeros,
                jnp.zeros((B,), bool))
     st = jax.lax.while_loop(lambda st: jnp.any(st.lanes.stage != Stage.DONE), body, st)
     split = partial(split_rows, p=p, m=m, n=n, bound_rows=bound_rows)
-    return _solution(st.lanes, st.unbounded, st.outer, s, split)
+    lanes = st.lanes._replace(iterations=st.lanes.iterations + st.spent)
+    return _solution(lanes, st.unbounded, st.outer, s, split)
 
 
 def _solution(lanes: LaneResult, unbounded, outer, s: SolveSettings, split) -> QPSolution:
