@@ -12,10 +12,14 @@ Single host, several devices (GPUs, or CPU with
     from prioqp_jax.distributed import simulate_sharded
     traj = simulate_sharded(scenarios, config)          # uses jax.devices()
 
-Several hosts: call ``jax.distributed.initialize()`` on every host first (coordinator
-address, process count and id come from the cluster environment or arguments); then
-``jax.devices()`` lists every host's devices, the mesh spans them, and each host passes the
-same global batch (or builds it with `jax.make_array_from_process_local_data`).
+Several processes (hosts, or processes on one machine): call `initialize` (a thin wrapper
+of ``jax.distributed.initialize``) in every process first, with the same coordinator address
+and process count and each its own id; then ``jax.devices()`` lists every process's devices,
+the mesh spans them, every process passes the same global batch (built from the same seed),
+and `to_host` gathers a sharded result onto every process. CPU processes exchange the
+gathered results through gloo (JAX's default CPU collectives). `prioqp montecarlo
+--coordinator HOST:PORT --num-processes N --process-id I` does all of it, one command per
+process, and process 0 writes the files.
 """
 
 from __future__ import annotations
@@ -37,6 +41,38 @@ from prioqp_jax.simulate import (
 )
 
 AXIS = "teams"
+
+
+def initialize(coordinator: str, num_processes: int, process_id: int) -> None:
+    """Join a multi-process run (``jax.distributed.initialize``), before any JAX computation.
+
+    Args:
+        coordinator: ``HOST:PORT`` of process 0 (it serves the coordinator there).
+        num_processes: how many processes take part.
+        process_id: this process, ``0 <= process_id < num_processes``.
+
+    Raises:
+        ValueError: malformed arguments (before anything connects).
+    """
+    host, sep, port = str(coordinator).rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"coordinator must be HOST:PORT, got {coordinator!r}")
+    if isinstance(num_processes, bool) or int(num_processes) < 1:
+        raise ValueError(f"num_processes must be a positive integer, got {num_processes!r}")
+    if not 0 <= int(process_id) < int(num_processes):
+        raise ValueError(f"process_id must be in [0, {num_processes}), got {process_id!r}")
+    jax.distributed.initialize(coordinator_address=str(coordinator),
+                               num_processes=int(num_processes), process_id=int(process_id))
+
+
+def to_host(x) -> np.ndarray:
+    """A (possibly sharded over several processes) array as a NumPy array on this process:
+    the whole array, gathered from every process when some of it lives elsewhere."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
 
 
 def team_mesh(devices=None) -> Mesh:

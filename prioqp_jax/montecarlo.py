@@ -309,7 +309,7 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
         l, and the summary keys converged_fraction, tolerance, failed_steps, wall_s,
         compile_s, and more (see the code).
     """
-    from prioqp_jax.distributed import shard_teams, sharded_simulator, team_mesh
+    from prioqp_jax.distributed import shard_teams, sharded_simulator, team_mesh, to_host
 
     mesh = team_mesh(devices)
     check_memory(settings.memory_bytes(mesh.size),
@@ -343,13 +343,13 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
         t0 = time.perf_counter()
         traj = jax.block_until_ready(compiled(scen))
         wall_s += time.perf_counter() - t0
-        vals = np.asarray(traj.values, np.float64)[real]
+        vals = to_host(traj.values).astype(np.float64)[real]
         J0.append(vals[:, 0])
         JT.append(vals[:, -1])
-        xT.append(np.asarray(traj.x, np.float64)[real][:, -1])
-        failed += int(np.asarray(traj.failed_steps)[real].sum())
-        iters = max(iters, int(np.asarray(traj.max_iterations)[real].max()))
-        status = max(status, int(np.asarray(traj.status)[real].max()))
+        xT.append(to_host(traj.x).astype(np.float64)[real][:, -1])
+        failed += int(to_host(traj.failed_steps)[real].sum())
+        iters = max(iters, int(to_host(traj.max_iterations)[real].max()))
+        status = max(status, int(to_host(traj.status)[real].max()))
     J0, JT, xT = np.concatenate(J0), np.concatenate(JT), np.concatenate(xT)
 
     upper, lower = stack_tables(ordered_partitions())
@@ -369,6 +369,7 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
 
     return {
         "settings": {**asdict(settings), "num_devices": mesh.size,
+                     "num_processes": jax.process_count(),
                      "qp_tol_used": settings.solver_tol,
                      "horizon_s": settings.dt * settings.num_steps},
         "initial_KJ_norm": kj0.tolist(),
@@ -446,6 +447,14 @@ def summary_lines(result: dict) -> list[str]:
 def _cmd_montecarlo(args) -> int:
     from prioqp_jax.outputs import check_output_dir, output_set
 
+    multi = args.coordinator is not None
+    if multi != (args.num_processes is not None) or multi != (args.process_id is not None):
+        raise ValueError("--coordinator, --num-processes and --process-id go together")
+    if multi:  # before anything touches a device
+        from prioqp_jax.distributed import initialize
+
+        initialize(args.coordinator, args.num_processes, args.process_id)
+    writer = not multi or args.process_id == 0
     modes = MODES if args.mode == "both" else (args.mode,)
     # one settings object per mode, all validated before anything runs
     runs = [MonteCarloSettings(
@@ -455,6 +464,10 @@ def _cmd_montecarlo(args) -> int:
     ) for mode in modes]
     check_memory(runs[0].memory_bytes(jax.device_count()),
                  f"--teams {args.teams} with --chunk {args.chunk}")
+    if not writer:  # another process of a multi-process run: compute, process 0 writes
+        for s in runs:
+            run_montecarlo(s, progress=False)
+        return 0
     out = check_output_dir(args.out)
     with output_set() as outs:  # with --mode both: both studies' files, or none
         for s in runs:
@@ -471,6 +484,7 @@ def _cmd_montecarlo(args) -> int:
 
 def add_subcommands(subparsers) -> None:
     """Register `prioqp montecarlo` on the CLI's subparsers."""
+    from prioqp_jax.argtypes import nonneg_int as _nonneg_int
     from prioqp_jax.argtypes import output_dir as _output_dir
     from prioqp_jax.argtypes import positive_float as _positive_float
     from prioqp_jax.argtypes import positive_int as _positive_int
@@ -514,4 +528,12 @@ def add_subcommands(subparsers) -> None:
                    help="arithmetic of the rollout (default float64: float32 cannot resolve "
                         "the slacks of deep stacks and reports INACCURATE steps)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="run as one of several processes (hosts): process 0's address; "
+                        "with --num-processes and --process-id, one command per process; "
+                        "process 0 writes the files")
+    p.add_argument("--num-processes", type=_positive_int, default=None,
+                   help="processes of a multi-process run")
+    p.add_argument("--process-id", type=_nonneg_int, default=None,
+                   help="this process's id in [0, --num-processes)")
     p.set_defaults(func=_cmd_montecarlo)

@@ -11,7 +11,9 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import numpy as np
+import pytest
 
 from prioqp_jax.distributed import pad_to_multiple
 
@@ -72,3 +74,44 @@ def test_pad_to_multiple():
     np.testing.assert_array_equal(np.asarray(padded["a"]), [0, 1, 2, 3, 4, 0, 0, 0])
     same, B = pad_to_multiple(tree, 5)
     assert B == 5 and same["a"].shape == (5,)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_processes_return_what_one_process_returns(tmp_path):
+    """`prioqp montecarlo` as two processes on this machine (jax.distributed with a local
+    coordinator, the teams sharded over both processes' devices, results gathered through
+    CPU collectives): team by team the same study as one process."""
+    from prioqp_jax.montecarlo import MonteCarloSettings, run_montecarlo
+
+    base = [sys.executable, "-m", "prioqp_jax.cli", "montecarlo", "--teams", "6", "--steps",
+            "10", "--dt", "0.05", "--value-functions", "analytic", "--chunk", "6",
+            "--no-progress"]
+    env = {**os.environ, "XLA_FLAGS": ""}
+    port = _free_port()
+    procs = [subprocess.Popen(
+        base + ["--out", str(tmp_path / f"p{i}"), "--coordinator", f"127.0.0.1:{port}",
+                "--num-processes", "2", "--process-id", str(i)],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for i in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, outs, strict=True):
+        assert p.returncode == 0, err
+    assert not (tmp_path / "p1").exists() or not any((tmp_path / "p1").iterdir())
+    # the same study in this one process (on one device), as the command would run it
+    a = run_montecarlo(MonteCarloSettings(teams=6, num_steps=10, dt=0.05, chunk=6,
+                                          value_functions="analytic"), progress=False,
+                       devices=jax.devices()[:1])
+    b = json.loads((tmp_path / "p0" / "montecarlo.json").read_text())
+    assert a["settings"]["num_processes"] == 1 and b["settings"]["num_processes"] == 2
+    assert b["settings"]["num_devices"] == 2
+    for key in ("initial_KJ_norm", "final_KJ_norm", "KJ_ratio", "top_level_error"):
+        np.testing.assert_allclose(b[key], a[key], rtol=1e-12, atol=1e-14, err_msg=key)
+    assert a["failed_steps"] == b["failed_steps"] == 0

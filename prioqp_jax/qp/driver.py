@@ -121,9 +121,10 @@ def batched_solve(data: LaneData, init: QPSolution | None, s: SolveSettings) -> 
         moved = busy & lanes.singular
         move = jnp.max(jnp.abs(lanes.z - st.center), axis=-1)
         ray = (lanes.z - st.center) / jnp.where(move > 0, move, 1.0)[:, None]
-        unbounded = moved & (st.outer >= 1) & (move >= 0.5 * st.last_move) & jax.vmap(
-            unbounded_certificate)(data.P, data.q, data.G, data.h, data.A, data.b, data.lb,
-                                   data.ub, ray)
+        steady = moved & (st.outer >= 1) & (move >= 0.5 * st.last_move)
+        unbounded = for_lanes(
+            jax.vmap(lambda a: unbounded_certificate(*a[0], a[1])), (data, ray),
+            jnp.zeros((B,), bool), steady, chunk)
         again = (moved & lanes.converged & ~lanes.infeasible & ~unbounded
                  & (lanes.residual > s.tol) & (move > 0))
         out_of_steps = again & (st.outer + 1 >= s.prox_steps)
