@@ -280,3 +280,78 @@ def test_an_objective_unbounded_below_is_dual_infeasible():
             assert np.all(np.asarray(G) @ d <= 1e-8)
         if lb is not None:
             assert np.all(d[np.isfinite(np.asarray(lb))] >= -1e-8)
+
+
+# --------------------------------------------------------------------------- the controller
+
+
+def _hexagon_f(dtype):
+    """The hexagon's four analytic tasks, a state and K, in ``dtype``."""
+    from prioqp_jax.scenarios import HEXAGON_GOALS, hexagon_tasks
+
+    tasks = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype),
+                                   hexagon_tasks(np.asarray(HEXAGON_GOALS)))
+    x = jnp.asarray(np.random.default_rng(3).uniform(-2, 2, 12), dtype)
+    return tasks, x
+
+
+@pytest.mark.parametrize("dtype", [F32, F64])
+def test_an_inactive_speed_limit_leaves_the_control_unchanged(dtype):
+    """A speed limit far above the demanded speeds is inactive: u is the unlimited u,
+    SOLVED, at every magnitude up to the dtype's largest (once read as scale, it gave u = 0
+    with SOLVED)."""
+    from prioqp_jax.controller import ControllerConfig, prioritized_control
+    from prioqp_jax.dynamics import single_integrator_team
+    from prioqp_jax.priority import priority_matrix
+
+    tasks, x = _hexagon_f(dtype)
+    K = jnp.asarray(priority_matrix([[1, 2, 3], [0]], 4, 1e-3), dtype)
+    kappa = jnp.asarray(10.0, dtype)
+    free = prioritized_control(ControllerConfig(single_integrator_team(6)), x, tasks, K, kappa)
+    assert int(free.status) == QPStatus.SOLVED
+    speed = float(jnp.max(jnp.abs(free.u)))
+    assert 0.1 < speed < 1e2  # the robots do move, well below every limit below
+    rtol = 1e-4 if dtype == F32 else 1e-9
+    for limit in [1e3, 1e6, 1e13, 1e16, 0.5 * _max_for(dtype)]:
+        out = prioritized_control(ControllerConfig(single_integrator_team(6), speed_limit=limit),
+                                  x, tasks, K, kappa)
+        assert int(out.status) == QPStatus.SOLVED, limit
+        np.testing.assert_allclose(out.u, free.u, rtol=rtol, atol=rtol * speed, err_msg=str(limit))
+
+
+@pytest.mark.parametrize("dtype", [
+    pytest.param(F32, marks=pytest.mark.xfail(strict=True, reason=(
+        "float32: the regularized multipliers' ray part (violation / eps, eps = 1e-5) is "
+        "not separable from the K rows' large bounded part; the extracted ray has "
+        "|C'r| / -d'r = 1.9e-3 > sqrt(ulp), so the status is INACCURATE"))),
+    F64])
+def test_an_arena_smaller_than_the_team_is_primal_infeasible(dtype):
+    """Hard arena rows no admissible input can satisfy (robots 2 units outside a 0.2-wide
+    arena, speed limit 0.5): PRIMAL_INFEASIBLE with a Farkas certificate, never SOLVED or
+    INACCURATE."""
+    from prioqp_jax.controller import ControllerConfig, build_qp, prioritized_control
+    from prioqp_jax.dynamics import single_integrator_team
+    from prioqp_jax.priority import priority_matrix
+    from prioqp_jax.qp.certificate import farkas_certificate
+    from prioqp_jax.safety import safety_constraints
+
+    tasks, x = _hexagon_f(dtype)
+    x = x.at[0].set(2.0)  # robot 1 is outside the arena by at least 1.9
+    safety = safety_constraints(6, arena=((-0.1, -0.1), (0.1, 0.1)), gamma=1.0)
+    config = ControllerConfig(single_integrator_team(6), speed_limit=0.5, safety=safety)
+    K = jnp.asarray(priority_matrix([[1, 2, 3], [0]], 4, 1e-3), dtype)
+    out = prioritized_control(config, x, tasks, K, jnp.asarray(10.0, dtype))
+    assert int(out.status) == QPStatus.PRIMAL_INFEASIBLE, QPStatus.message(int(out.status))
+    qp, _ = build_qp(config, x, tasks, K, jnp.asarray(10.0, dtype))
+    s = out.qp
+    assert bool(farkas_certificate(qp.G, qp.h, jnp.zeros((0, qp.G.shape[1]), dtype),
+                                   jnp.zeros((0,), dtype), qp.lb, qp.ub, s.y_ineq, s.y_eq,
+                                   s.y_lb, s.y_ub))
+    # the certificate by hand: y >= 0 with G'y + y_ub - y_lb = 0 and h'y + ub'y_ub - lb'y_lb < 0
+    y, yu, yl = (np.asarray(a, np.float64) for a in (s.y_ineq, s.y_ub, s.y_lb))
+    G, h = np.asarray(qp.G, np.float64), np.asarray(qp.h, np.float64)
+    lb, ub = np.asarray(qp.lb, np.float64), np.asarray(qp.ub, np.float64)
+    assert min(y.min(), yu.min(), yl.min()) >= 0
+    gap = h @ y + np.where(yu > 0, ub, 0) @ yu - np.where(yl > 0, lb, 0) @ yl
+    assert gap < 0
+    assert np.max(np.abs(G.T @ y + yu - yl)) <= 1e-3 * abs(gap)

@@ -112,9 +112,8 @@ def dual_active_set(rq: RowQP, w0, W0, *, eps, tol, max_iter, skip=False) -> Loo
     def body(st: _LoopState) -> _LoopState:
         w, W = st.w, st.W
         L = cholesky(masked_face_matrix(H, W, eps))
-        wp = w
-        for _ in range(PROX_REPEATS):
-            wp = cho_solve(L, jnp.where(W, -c + eps * wp, 0.0))
+        wp = lax.fori_loop(0, PROX_REPEATS,
+                           lambda _, wp: cho_solve(L, jnp.where(W, -c + eps * wp, 0.0)), w)
         dw = wp - w
         neg = W & ~is_eq & (dw < 0)
         ratio = jnp.where(neg, w / jnp.where(neg, -dw, 1.0), jnp.inf)
@@ -164,11 +163,13 @@ def farkas_ray(rq: RowQP, w, eps):
     is_eq = rq.is_eq
     a = is_eq | (w > 0)
     L = cholesky(masked_face_matrix(rq.H, a, eps))
-    r = jnp.where(a, w, 0.0)
-    for _ in range(RAY_ITERATIONS):
+
+    def inverse_iteration(_, r):
         r = cho_solve(L, r)
         r = jnp.where(is_eq, r, jnp.maximum(r, 0.0))
-        r = r / jnp.maximum(jnp.max(jnp.abs(r), initial=0.0), jnp.finfo(r.dtype).tiny)
+        return r / jnp.maximum(jnp.max(jnp.abs(r), initial=0.0), jnp.finfo(r.dtype).tiny)
+
+    r = lax.fori_loop(0, RAY_ITERATIONS, inverse_iteration, jnp.where(a, w, 0.0))
     r = jnp.where(a, r, 0.0)
     gap = -(rq.d @ r)
     resid = jnp.sqrt(jnp.sum(jnp.square(rq.C.T @ r)))
@@ -189,12 +190,13 @@ def polish(rq: RowQP, w, eps, steps=3):
     is_eq = rq.is_eq
     W = is_eq | (w > 0)
     L = cholesky(masked_face_matrix(rq.H, W, eps))
-    zt = -(rq.qt + rq.C.T @ w)
-    for _ in range(steps):
-        s = rq.d - rq.C @ zt
-        dw = cho_solve(L, jnp.where(W, -s, 0.0))
-        zt = zt - rq.C.T @ dw
-        w = w + dw
+
+    def refine(_, zw):
+        zt, w = zw
+        dw = cho_solve(L, jnp.where(W, -(rq.d - rq.C @ zt), 0.0))
+        return zt - rq.C.T @ dw, w + dw
+
+    zt, w = lax.fori_loop(0, steps, refine, (-(rq.qt + rq.C.T @ w), w))
     w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
     # final scaled KKT error measured on z~ itself (used to flag INACCURATE results)
     err = scaled_kkt_error(rq.d - rq.C @ zt, w, is_eq)
@@ -242,8 +244,12 @@ def safeguarded_solve(rq: RowQP, w0, *, eps, tol, max_iter) -> SafeguardResult:
                            skip=inf0)
     converged = loop.converged & ~inf0  # (a skipped loop reports converged)
     zt, w, err = refine_face(rq, loop.w, eps, tol)
-    r, inf = run_if(~converged & ~inf0, lambda: farkas_ray(rq, loop.w, eps), (r0, inf0))
-    infeasible = ~converged & inf
+    # A loop that stopped at a point the refinement cannot certify may have grown along a
+    # ray: in float32 the regularized multipliers of an infeasible problem saturate near
+    # violation / eps, and the loop's roundoff-relative tolerance then accepts them.
+    certified = converged & (err <= tol)
+    r, inf = run_if(~certified & ~inf0, lambda: farkas_ray(rq, loop.w, eps), (r0, inf0))
+    infeasible = ~certified & inf
     return SafeguardResult(zt=zt, w=jnp.where(infeasible, r, w), err=err,
                            iterations=loop.iterations, converged=converged,
                            infeasible=infeasible)
