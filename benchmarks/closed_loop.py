@@ -1,10 +1,13 @@
 """Closed-loop throughput: team-steps per second of the hexagon scenario (learned tasks).
 
 One team-step = one control step of one 6-robot team: 4 learned value networks (value and
-gradient), the QP rows, one prioritized QP (16 variables, 32 rows), one Euler step.
+gradient), the QP rows, one prioritized QP (16 variables, 7 rows and 12 speed-limit
+bounds), one Euler step.
 
 Measured, side by side in the same run (same machine load):
-    ours          `vmap(_simulate)` with the default active-set solver (`solve_qp`)
+    ours          `vmap(rollout)` with the default active-set solver (`solve_qp`)
+    rows-only     the same rollout with the QP replaced by a clipped linear map of its rows
+                  (networks, gradients, assembly, integration): the QP's share of a step
     ours+osqp     the same pipeline with `solver_method="osqp"` (jaxopt's OSQP)
     ours+qpax     the same rows and rollout, each QP solved by `qpax.solve_qp` (interior point)
     numpy+osqp    a conventional loop: per step, rows from a jitted JAX function, then the
@@ -16,7 +19,10 @@ compiled rollout) next to a matrix multiply measured in the same run.
 Before timing, every peer's final states are checked against ours (OSQP and qpax to their
 accuracy). Writes OUT/closed_loop.json and OUT/closed_loop.png.
 
-    python benchmarks/closed_loop.py [--quick] [--out results/benchmarks]
+    python benchmarks/closed_loop.py [--quick] [--host-devices 2] [--out results/benchmarks]
+
+``--host-devices 2`` splits the teams over two forced CPU devices (one per core,
+`prioqp_jax.distributed`); without it one device runs with XLA's intra-op threads.
 """
 
 from __future__ import annotations
@@ -25,11 +31,32 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-import jax
+
+def _host_devices(argv) -> int:
+    """``--host-devices N`` from the command line (read before jax is imported: XLA takes
+    the number of CPU devices from XLA_FLAGS at start-up)."""
+    for i, a in enumerate(argv):
+        if a.startswith("--host-devices"):
+            value = a.split("=", 1)[1] if "=" in a else (argv[i + 1] if i + 1 < len(argv) else "")
+            try:
+                return max(1, int(value))
+            except ValueError:
+                raise SystemExit(f"closed_loop.py: error: --host-devices must be an integer, "
+                                 f"got {value!r}") from None
+    return 1
+
+
+HOST_DEVICES = _host_devices(sys.argv[1:]) if __name__ == "__main__" else 1
+if HOST_DEVICES > 1:
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
+                               f"device_count={HOST_DEVICES}").strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)  # scripts may; float32 runs cast their arrays
 
@@ -37,13 +64,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from prioqp_jax.controller import ControllerConfig, build_qp  # noqa: E402
+from prioqp_jax.distributed import shard_teams, sharded_simulator, team_mesh  # noqa: E402
 from prioqp_jax.dynamics import single_integrator_team  # noqa: E402
 from prioqp_jax.priority import constant_schedule  # noqa: E402
 from prioqp_jax.scenarios import HexagonSettings, hexagon_problem  # noqa: E402
 from prioqp_jax.simulate import (  # noqa: E402
     Scenario,
     SimConfig,
-    _simulate,
+    rollout,
     share_common_leaves,
     team_view,
 )
@@ -86,15 +114,51 @@ def scaling_batch(N: int, M: int, B: int, dtype, key):
 def rollout_fn(controller: ControllerConfig, steps: int, solver: str, in_axes=0):
     """A jitted batched rollout returning final states and the failed-step count
     (``in_axes``: which scenario leaves are batched, from `share_common_leaves`)."""
+    if solver == "ours" and len(jax.devices()) > 1:
+        # teams split over the devices (`prioqp_jax.distributed`), networks replicated
+        cfg = SimConfig(controller=controller, dt=DT, num_steps=steps, record_every=steps)
+        mesh = team_mesh()
+        sim = sharded_simulator(cfg, mesh, in_axes)
+
+        def run(s):
+            tr = sim(s)
+            return tr.x[:, -1], jnp.sum(tr.failed_steps)
+
+        return jax.jit(run), lambda s: shard_teams(s, mesh, in_axes)
     if solver in ("ours", "ours+osqp"):
         ctrl = controller if solver == "ours" else replace(controller, solver_method="osqp")
         cfg = SimConfig(controller=ctrl, dt=DT, num_steps=steps, record_every=steps)
 
         def run(s):
-            tr = jax.vmap(lambda one: _simulate(one, cfg), in_axes=(in_axes,))(s)
+            tr = jax.vmap(lambda one: rollout(one, cfg), in_axes=(in_axes,))(s)
             return tr.x[:, -1], jnp.sum(tr.failed_steps)
 
-        return jax.jit(run)
+        return jax.jit(run), None
+    if solver == "rows-only":
+        # The same rollout with the QP replaced by a clipped linear map of its rows: the
+        # networks, their gradients, the row assembly and the integration, nothing else.
+        m = controller.dynamics.control_dim
+        vmax = controller.speed_limit
+
+        def one(s):
+            def step(x, k):
+                K, mask = s.schedule.at(k * DT)
+                qp, _ = build_qp(controller, x, s.tasks, K, s.kappa, mask)
+                u = jnp.clip(-0.01 * (qp.G[:, :m].T @ jnp.where(jnp.isfinite(qp.h), qp.h, 0.0)),
+                             -vmax, vmax)
+                return controller.dynamics.step(x, u, DT), None
+            return jax.lax.scan(step, s.x0, jnp.arange(steps))[0]
+
+        def run(s):
+            x = jax.vmap(one, in_axes=(in_axes,))(s)
+            return x, jnp.zeros((), jnp.int32)
+
+        if len(jax.devices()) > 1:
+            mesh = team_mesh()
+            split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("teams"))
+            return jax.jit(run, out_shardings=(split, None)), lambda s: shard_teams(s, mesh,
+                                                                                    in_axes)
+        return jax.jit(run), None
     if solver == "ours+qpax":
         import qpax
 
@@ -103,9 +167,10 @@ def rollout_fn(controller: ControllerConfig, steps: int, solver: str, in_axes=0)
                 K, mask = s.schedule.at(k * DT)
                 qp, _ = build_qp(controller, x, s.tasks, K, s.kappa, mask)
                 n = qp.q.shape[0]
+                G, h = bounds_as_rows(qp, controller)  # qpax has no bounds
                 z, *_rest, converged, _ = qpax.solve_qp(
                     jnp.diag(qp.P), qp.q, jnp.zeros((0, n), x.dtype), jnp.zeros((0,), x.dtype),
-                    qp.G, qp.h)
+                    G, h)
                 u = z[: controller.dynamics.control_dim]
                 return controller.dynamics.step(x, u, DT), ~jnp.asarray(converged).astype(bool)
             x, bad = jax.lax.scan(step, s.x0, jnp.arange(steps))
@@ -115,8 +180,19 @@ def rollout_fn(controller: ControllerConfig, steps: int, solver: str, in_axes=0)
             x, bad = jax.vmap(one, in_axes=(in_axes,))(s)
             return x, jnp.sum(bad)
 
-        return jax.jit(run)
+        return jax.jit(run), None
     raise ValueError(solver)
+
+
+def bounds_as_rows(qp, controller: ControllerConfig):
+    """``(G, h)`` with the input bounds ``lb <= u <= ub`` (the first ``m`` variables) appended
+    as rows, for solvers without bounds."""
+    if qp.lb is None:
+        return qp.G, qp.h
+    m = controller.dynamics.control_dim
+    E = jnp.eye(m, qp.q.shape[0], dtype=qp.G.dtype)
+    return (jnp.concatenate([qp.G, E, -E]),
+            jnp.concatenate([qp.h, qp.ub[:m], -qp.lb[:m]]))
 
 
 def numpy_osqp_loop(scenario1: Scenario, controller: ControllerConfig, steps: int):
@@ -129,24 +205,38 @@ def numpy_osqp_loop(scenario1: Scenario, controller: ControllerConfig, steps: in
                                       mask)[0])
     x = np.asarray(scenario1.x0, np.float64)
     qp = rows(jnp.asarray(x, scenario1.x0.dtype))
-    G = np.asarray(qp.G, np.float64)
-    pattern = sp.csc_matrix(np.ones_like(G))  # dense pattern: values change every step
+    k, n = qp.G.shape
+
+    def constraints(qp):
+        """OSQP's ``l <= A z <= u``: the rows, then every variable's bounds (+-inf: none)."""
+        lb = np.full(n, -np.inf) if qp.lb is None else np.asarray(qp.lb, np.float64)
+        ub = np.full(n, np.inf) if qp.ub is None else np.asarray(qp.ub, np.float64)
+        A = np.vstack([np.asarray(qp.G, np.float64), np.eye(n)])
+        return A, np.concatenate([np.full(k, -np.inf), lb]), np.concatenate(
+            [np.asarray(qp.h, np.float64), ub])
+
+    A, lo, hi = constraints(qp)
+    pattern = sp.csc_matrix(np.ones_like(A))  # dense pattern: values change every step
     solver = osqp.OSQP()
     solver.setup(P=sp.diags(np.asarray(qp.P, np.float64)).tocsc(), q=np.asarray(qp.q, float),
-                 A=pattern, l=np.full(G.shape[0], -np.inf), u=np.asarray(qp.h, float),
-                 verbose=False, eps_abs=1e-6, eps_rel=1e-6, polish=True)
+                 A=pattern, l=lo, u=hi, verbose=False, eps_abs=1e-6, eps_rel=1e-6, polish=True)
     m = controller.dynamics.control_dim
     t0 = time.perf_counter()
     for _ in range(steps):
         qp = rows(jnp.asarray(x, scenario1.x0.dtype))
-        G = np.asarray(qp.G, np.float64)
-        solver.update(Ax=G.T.reshape(-1), u=np.asarray(qp.h, np.float64))  # CSC column order
+        A, lo, hi = constraints(qp)
+        solver.update(Ax=A.T.reshape(-1), l=lo, u=hi)  # CSC column order
         res = solver.solve()
         x = x + DT * res.x[:m]
     return x, time.perf_counter() - t0
 
 
-def time_call(fn, arg, reps: int):
+def time_call(fn_place, arg, reps: int):
+    """Compile ``fn`` apart, one warm-up call, then the best of ``reps`` timed calls (``place``
+    puts the argument on the devices first, outside the timing)."""
+    fn, place = fn_place
+    if place is not None:
+        arg = jax.block_until_ready(place(arg))
     t0 = time.perf_counter()
     compiled = fn.lower(arg).compile()
     compile_s = time.perf_counter() - t0
@@ -184,7 +274,10 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="small batches, few steps")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--batches", type=str, default=None, help="comma list, e.g. 1,64,1024")
-    ap.add_argument("--solvers", type=str, default="ours,ours+osqp,ours+qpax,numpy+osqp")
+    ap.add_argument("--solvers", type=str,
+                    default="ours,rows-only,ours+osqp,ours+qpax,numpy+osqp")
+    ap.add_argument("--host-devices", type=int, default=1,
+                    help="split the teams over N forced CPU devices (one per core)")
     ap.add_argument("--dtypes", type=str, default="float32,float64")
     ap.add_argument("--scaling-n", type=str, default=None, help="comma list of robot counts")
     ap.add_argument("--scaling-m", type=str, default=None, help="comma list of task counts")
@@ -211,16 +304,24 @@ def main(argv=None) -> int:
             "cpus": os.cpu_count(), "python": platform.python_version(),
             "jax": jax.__version__, "backend": jax.default_backend(),
             "devices": len(jax.devices()), "loadavg_start": os.getloadavg(),
+            "parallelism": (f"teams split over {len(jax.devices())} forced CPU devices "
+                            "(XLA_FLAGS=--xla_force_host_platform_device_count)"
+                            if len(jax.devices()) > 1 else
+                            "one CPU device; XLA's intra-op threads on all cores"),
             "steps_per_rollout": steps, "dt": DT, "quick": quick}
     print(json.dumps(info))
     results = {"info": info, "runs": [], "scaling": [], "agreement": {}}
 
     # -- agreement before timing (float64, batch 4, and the numpy loop on team 0)
     scen, axes, ctrl = hexagon_batch(4, jnp.float64, key)
-    ref, bad = rollout_fn(ctrl, steps, "ours", axes)(scen)
+    def call(fn_place, arg):
+        fn, place = fn_place
+        return fn(arg if place is None else place(arg))
+
+    ref, bad = call(rollout_fn(ctrl, steps, "ours", axes), scen)
     assert int(bad) == 0, "our pipeline reported failed steps"
     for peer in [p for p in ("ours+osqp", "ours+qpax") if p in solvers]:
-        x, pbad = rollout_fn(ctrl, steps, peer, axes)(scen)
+        x, pbad = call(rollout_fn(ctrl, steps, peer, axes), scen)
         diff = float(jnp.max(jnp.abs(x - ref)))
         results["agreement"][peer] = {"max_abs_state_diff": diff, "failed_steps": int(pbad),
                                       "agrees": diff < 1e-3}
@@ -251,8 +352,9 @@ def main(argv=None) -> int:
                          if d[0] in dtypes]:
         for B in batches:
             scen, axes, ctrl = hexagon_batch(B, dtype, key)
-            for solver in [v for v in ("ours", "ours+osqp", "ours+qpax") if v in solvers]:
-                if solver != "ours" and B not in peer_batches:
+            for solver in [v for v in ("ours", "rows-only", "ours+osqp", "ours+qpax")
+                           if v in solvers]:
+                if solver not in ("ours", "rows-only") and B not in peer_batches:
                     continue
                 try:
                     (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, solver, axes),
@@ -306,9 +408,19 @@ def main(argv=None) -> int:
         if loop is not None:
             ratios[f"{dname} ours best (batch {ours['batch']}) / numpy+osqp"] = (
                 ours["team_steps_per_s"] / loop["team_steps_per_s"])
+    # the QP's share of a team-step: 1 - (rows-only time) / (full time), same dtype and batch
+    for dname in ("float32", "float64"):
+        for r in [r for r in results["runs"] if r["solver"] == "ours" and r["dtype"] == dname
+                  and "error" not in r]:
+            rows = [q for q in results["runs"] if q["solver"] == "rows-only"
+                    and q["dtype"] == dname and q["batch"] == r["batch"] and "error" not in q]
+            if rows:
+                share = 1 - rows[0]["team_steps_per_s"] ** -1 / r["team_steps_per_s"] ** -1
+                r["qp_share"] = share
+                ratios[f"{dname} QP share of a team-step (batch {r['batch']})"] = share
     results["ratios"] = ratios
     for k, v in ratios.items():
-        print(f"ratio {k}: {v:.1f}x")
+        print(f"ratio {k}: {v:.3g}")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

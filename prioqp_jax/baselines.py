@@ -44,7 +44,7 @@ import numpy as np
 from flax import struct
 
 from prioqp_jax.controller import ControllerConfig, build_qp
-from prioqp_jax.priority import Levels, _check_l, _check_levels
+from prioqp_jax.priority import Levels, check_l, check_levels
 from prioqp_jax.qp import QPSolution, QPStatus, solve_qp
 from prioqp_jax.simulate import SimConfig, Trajectory
 from prioqp_jax.tasks import Task
@@ -95,7 +95,7 @@ def level_matrix(levels: Levels, num_tasks: int, num_levels: int | None = None) 
     Raises:
         ValueError: malformed levels, or more levels than `num_levels`.
     """
-    levels = _check_levels(levels, num_tasks)
+    levels = check_levels(levels, num_tasks)
     rest = sorted(set(range(num_tasks)) - {i for lv in levels for i in lv})
     if rest:
         levels = levels + [rest]
@@ -120,7 +120,7 @@ def make_level_schedule(
     dtype=jnp.float32,
 ) -> LevelSchedule:
     """A `LevelSchedule` from [(start_time, levels), ...], the `make_schedule` input."""
-    l = _check_l(l)
+    l = check_l(l)
     if isinstance(stacks, (str, bytes)) or not isinstance(stacks, Sequence) or not stacks:
         raise ValueError("stacks must be a non-empty sequence of (start_time, levels) pairs")
     times, mats = [], []

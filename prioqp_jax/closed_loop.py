@@ -1,6 +1,6 @@
 """A differentiable control layer: closed-loop objectives and their gradients.
 
-The rollout `prioqp_jax.simulate._simulate` is a `lax.scan` of control steps; each step's
+The rollout `prioqp_jax.simulate.rollout` is a `lax.scan` of control steps; each step's
 QP is differentiated implicitly through its KKT conditions (`prioqp_jax.qp.diff`), and the
 warm start it receives from the previous step is a `stop_gradient` inside `solve_qp` (the
 solution does not depend on the starting guess, so that is exact). Reverse mode through
@@ -25,10 +25,9 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-import jax
 import jax.numpy as jnp
 
-from prioqp_jax.simulate import Scenario, SimConfig, _simulate
+from prioqp_jax.simulate import Scenario, SimConfig, rollout
 
 Array = jnp.ndarray
 
@@ -85,7 +84,7 @@ def with_params(scenario: Scenario, params: ClosedLoopParams) -> Scenario:
 
 def final_values(scenario: Scenario, config: SimConfig) -> Array:
     """(M,) the task values J_i(x(T)) at the end of the rollout."""
-    return _simulate(scenario, config).values[-1]
+    return rollout(scenario, config).values[-1]
 
 
 def final_task_loss(
@@ -131,12 +130,7 @@ def final_goal_error(
         robots: K robot indices (static).
         robot_dim: d.
     """
-    traj = _simulate(with_params(scenario, params), config)
+    traj = rollout(with_params(scenario, params), config)
     xT = traj.x[-1].reshape(-1, robot_dim)
     diff = xT[jnp.asarray(robots)] - jnp.asarray(targets, xT.dtype)
     return jnp.sum(diff * diff)
-
-
-def loss_and_grad(loss_fn, params: ClosedLoopParams, *args, **kwargs):
-    """(loss, gradient pytree like `params`) of ``loss_fn(params, *args, **kwargs)``."""
-    return jax.value_and_grad(loss_fn)(params, *args, **kwargs)

@@ -1,7 +1,7 @@
 """Shard a batch of teams over all devices with `jax.sharding`.
 
 Teams are independent, so the batch axis is split over a 1-D device mesh (axis name
-``"teams"``) and every device runs `jax.vmap(_simulate)` on its slice: no communication
+``"teams"``) and every device runs `jax.vmap(rollout)` on its slice: no communication
 inside the rollout, and the result is identical to a single-device run (same per-lane
 program, same arithmetic). The batch must be a multiple of the device count;
 `pad_to_multiple` pads it by repeating the first team, and the caller drops the padding.
@@ -35,9 +35,9 @@ from prioqp_jax.simulate import (
     Scenario,
     SimConfig,
     Trajectory,
-    _simulate,
     batch_size,
     map_leaves,
+    rollout,
 )
 
 AXIS = "teams"
@@ -140,7 +140,7 @@ def _sharded_simulator(config: SimConfig, mesh: Mesh, axes_leaves: tuple, axes_d
     in_shardings = jax.tree_util.tree_map(lambda a: whole if a is None else split, in_axes,
                                           is_leaf=lambda a: a is None)
     return jax.jit(
-        lambda s: jax.vmap(lambda one: _simulate(one, config), in_axes=(in_axes,))(s),
+        lambda s: jax.vmap(lambda one: rollout(one, config), in_axes=(in_axes,))(s),
         in_shardings=(in_shardings,),
         out_shardings=split,
     )

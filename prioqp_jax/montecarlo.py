@@ -49,6 +49,15 @@ from prioqp_jax.tasks import hexagon_weights, worst_edge_error
 NUM_TASKS = 4
 MODES = ("realizable", "unrealizable")
 
+#: The default step, chosen by convergence: the converged fraction must change by less than
+#: one percentage point when dt is halved. Measured on 256 realizable teams (seed 0, learned
+#: networks, T = 30 s, float64; `prioqp montecarlo --teams 256 --seed 0 --dt DT --steps S`).
+DT_CONVERGENCE = {"teams": 256, "seed": 0, "horizon_s": 30.0,
+                  "dt": [0.02, 0.01, 0.005], "converged_fraction": [0.9219, 0.9688, 0.9766],
+                  "failed_steps": [5, 0, 0]}
+DEFAULT_DT = 0.01  # 0.01 -> 0.005 changes the fraction by 0.78 points; 0.02 -> 0.01 by 4.7
+DEFAULT_STEPS = 3000  # T = 30 s
+
 
 def ordered_partitions(num_tasks: int = NUM_TASKS, min_levels: int = 2) -> list:
     """Every stack over `num_tasks` tasks: ordered set partitions with >= min_levels levels.
@@ -108,8 +117,8 @@ class MonteCarloSettings:
     teams: int = 10_000
     mode: str = "realizable"
     value_functions: str = "learned"
-    dt: float = 0.1
-    num_steps: int = 300
+    dt: float = DEFAULT_DT
+    num_steps: int = DEFAULT_STEPS
     chunk: int = 500
     box: float = 2.0
     kappa_range: tuple = (1.0, 100.0)
@@ -291,6 +300,55 @@ def _task_errors(x: np.ndarray, goals: np.ndarray) -> np.ndarray:
     return np.concatenate([edge[:, None], dist], axis=1)
 
 
+#: A team whose fastest input component at T exceeds this (units/s) is still moving.
+MOVING_SPEED = 1e-3
+#: A task row whose slack at T exceeds this, relative to the row's scale, is inactive.
+INACTIVE_SLACK = 1e-6
+#: What a team that did not converge is classified as (see `classify_teams`).
+NOT_CONVERGED_KINDS = ("a task constraint inactive at T", "still moving at T",
+                       "at rest away from N(K)")
+
+
+def _final_row_slacks(config: SimConfig, in_axes):
+    """A jitted ``(scenarios, x (B, n), u (B, m), delta (B, M)) -> (B, M)`` of the task rows'
+    relative slacks ``(b_i - a_i u + delta_i) / (|b_i| + |a_i||u| + |delta_i|)`` at the
+    final state and stack (0: the row is active, as Proposition 1 assumes)."""
+    from prioqp_jax.controller import task_rows
+
+    t_end = config.dt * config.num_steps
+
+    def one(scen, x, u, delta):
+        _, mask = scen.schedule.at(jnp.asarray(t_end, x.dtype))
+        rows = task_rows(config.controller, x, scen.tasks, mask)
+        slack = rows.b - rows.a @ u + delta
+        scale = jnp.abs(rows.b) + jnp.abs(rows.a) @ jnp.abs(u) + jnp.abs(delta)
+        return jnp.where(mask > 0, slack / jnp.maximum(scale, jnp.finfo(x.dtype).tiny), 0.0)
+
+    return jax.jit(jax.vmap(one, in_axes=(in_axes, 0, 0, 0)))
+
+
+def classify_teams(converged, moving, inactive) -> dict:
+    """Why teams did not converge: the first of a task constraint inactive at T
+    (Proposition 1's assumption fails), still moving at T (horizon too short), or at rest
+    away from N(K); and the converged fraction among teams that satisfy the assumption.
+
+    Args: bool arrays (N,): converged, still moving at T, some task row inactive at T.
+    """
+    converged, moving, inactive = (np.asarray(a, bool) for a in (converged, moving, inactive))
+    kind = np.where(inactive, 0, np.where(moving, 1, 2))
+    counts = {name: int(np.sum(~converged & (kind == i)))
+              for i, name in enumerate(NOT_CONVERGED_KINDS)}
+    assumed = ~inactive
+    return {
+        "not_converged": counts,
+        "teams_with_all_task_rows_active": int(assumed.sum()),
+        "converged_fraction_with_all_task_rows_active": (
+            float(converged[assumed].mean()) if assumed.any() else None),
+        "moving_speed": MOVING_SPEED,
+        "inactive_slack": INACTIVE_SLACK,
+    }
+
+
 def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
                    progress: bool = True, devices=None) -> dict:
     """Run the study and return a JSON-ready dict (see `prioqp montecarlo --help`).
@@ -333,7 +391,8 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
         from tqdm import tqdm
 
         starts = tqdm(starts, desc=f"montecarlo ({settings.mode})", unit="chunk")
-    J0, JT, xT, failed, iters, status = [], [], [], 0, 0, 0
+    slacks_fn = _final_row_slacks(config, in_axes)
+    J0, JT, xT, speed, inactive, failed, iters, status = [], [], [], [], [], 0, 0, 0
     wall_s = 0.0
     for start in starts:
         idx = np.arange(start, start + chunk)
@@ -347,10 +406,15 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
         J0.append(vals[:, 0])
         JT.append(vals[:, -1])
         xT.append(to_host(traj.x).astype(np.float64)[real][:, -1])
+        uT = traj.u[:, -1]
+        speed.append(np.max(np.abs(to_host(uT).astype(np.float64)), axis=1)[real])
+        sl = slacks_fn(scen, traj.x[:, -1], uT, traj.delta[:, -1])
+        inactive.append(np.any(to_host(sl).astype(np.float64) > INACTIVE_SLACK, axis=1)[real])
         failed += int(to_host(traj.failed_steps)[real].sum())
         iters = max(iters, int(to_host(traj.max_iterations)[real].max()))
         status = max(status, int(to_host(traj.status)[real].max()))
     J0, JT, xT = np.concatenate(J0), np.concatenate(JT), np.concatenate(xT)
+    speed, inactive = np.concatenate(speed), np.concatenate(inactive)
 
     upper, lower = stack_tables(ordered_partitions())
     s = draw["stack"]
@@ -371,6 +435,7 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
         "settings": {**asdict(settings), "num_devices": mesh.size,
                      "num_processes": jax.process_count(),
                      "qp_tol_used": settings.solver_tol,
+                     "dt_convergence_check": DT_CONVERGENCE,
                      "horizon_s": settings.dt * settings.num_steps},
         "initial_KJ_norm": kj0.tolist(),
         "final_KJ_norm": kjT.tolist(),
@@ -390,6 +455,9 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
         "stack": [[list(lv) for lv in stacks[i]] for i in s],
         "kappa": draw["kappa"].tolist(),
         "l": draw["l"].tolist(),
+        "final_speed": speed.tolist(),
+        "task_row_inactive_at_T": inactive.tolist(),
+        **classify_teams(converged, speed > MOVING_SPEED, inactive),
         "failed_steps": failed,
         "worst_status": status,
         "max_qp_iterations": iters,
@@ -441,6 +509,11 @@ def summary_lines(result: dict) -> list[str]:
         f"{result['tolerance']:g} (||KJ(T)||/||KJ(0)|| median {q[50]:.2e}, p90 {q[90]:.2e}, "
         f"max {q[100]:.2e})",
         f"top-level task error at T: median {t[50]:.3g}, p90 {t[90]:.3g}, max {t[100]:.3g}",
+        "not converged: " + ", ".join(f"{v} {k}" for k, v in result["not_converged"].items()),
+        f"converged fraction among the {result['teams_with_all_task_rows_active']} teams "
+        "whose task rows are all active at T (Proposition 1's assumption): "
+        + ("n/a" if result["converged_fraction_with_all_task_rows_active"] is None else
+           f"{result['converged_fraction_with_all_task_rows_active']:.4f}"),
     ]
 
 
@@ -510,10 +583,12 @@ def add_subcommands(subparsers) -> None:
                    help="realizable stacks, unrealizable stacks, or both (default realizable)")
     p.add_argument("--value-functions", choices=("learned", "analytic"), default="learned",
                    help="task value functions (default: the shipped learned networks)")
-    p.add_argument("--dt", type=_positive_float, default=0.1,
-                   help="step in s, at most 0.1 (default 0.1)")
-    p.add_argument("--steps", type=_positive_int, default=300,
-                   help="number of steps, at most 2**31 - 1 (default 300, i.e. 30 s)")
+    p.add_argument("--dt", type=_positive_float, default=DEFAULT_DT,
+                   help=f"step in s, at most 0.1 (default {DEFAULT_DT}: halving it changes "
+                        "the converged fraction by less than one percentage point)")
+    p.add_argument("--steps", type=_positive_int, default=DEFAULT_STEPS,
+                   help=f"number of steps, at most 2**31 - 1 (default {DEFAULT_STEPS}, i.e. "
+                        f"{DEFAULT_DT * DEFAULT_STEPS:g} s)")
     p.add_argument("--chunk", type=_positive_int, default=500,
                    help="teams per compiled call (default 500)")
     p.add_argument("--tolerance", type=_unit_interval, default=1e-2,

@@ -26,7 +26,9 @@ Array = jnp.ndarray
 Levels = Sequence[Sequence[int]]
 
 
-def _check_levels(levels: Levels, num_tasks: int) -> list[list[int]]:
+def check_levels(levels: Levels, num_tasks: int) -> list[list[int]]:
+    """``levels`` (highest priority first) as lists of ints, or a ``ValueError`` naming what
+    is wrong: a task in two levels, an index outside ``[0, num_tasks)``, an empty level."""
     if isinstance(num_tasks, bool) or not hasattr(num_tasks, "__index__") or num_tasks < 1:
         raise ValueError(f"num_tasks must be a positive integer, got {num_tasks!r}")
     num_tasks = int(num_tasks)
@@ -59,7 +61,8 @@ def _check_levels(levels: Levels, num_tasks: int) -> list[list[int]]:
     return checked
 
 
-def _check_l(l) -> float:
+def check_l(l) -> float:
+    """The priority ratio ``l`` as a float in (0, 1), or a ``ValueError``."""
     try:
         l = float(l)
     except (TypeError, ValueError):
@@ -75,7 +78,7 @@ def priority_selectors(levels: Levels, num_tasks: int) -> tuple[np.ndarray, np.n
     Row r pairs task i (upper[r, i] = 1) of one level with task j (lower[r, j] = 1) of the
     next lower level; rows are ordered by level, then i, then j.
     """
-    levels = _check_levels(levels, num_tasks)
+    levels = check_levels(levels, num_tasks)
     rows = [(i, j) for hi, lo in zip(levels, levels[1:], strict=False) for i in hi for j in lo]
     upper = np.zeros((len(rows), num_tasks))
     lower = np.zeros((len(rows), num_tasks))
@@ -102,7 +105,7 @@ def priority_matrix(levels: Levels, num_tasks: int, l: float) -> np.ndarray:
         ValueError: a task in two levels, an index out of range, an empty level, or l
             outside (0, 1).
     """
-    l = _check_l(l)
+    l = check_l(l)
     upper, lower = priority_selectors(levels, num_tasks)
     return l * lower - upper
 
@@ -182,7 +185,7 @@ def make_schedule(
         ValueError: on any malformed stack, non-increasing times, bad masks, or a stack
             with more rows than `num_rows`.
     """
-    l = _check_l(l)
+    l = check_l(l)
     if isinstance(stacks, (str, bytes)) or not isinstance(stacks, Sequence) or not stacks:
         raise ValueError("stacks must be a non-empty sequence of (start_time, levels) pairs")
     times, uppers, lowers = [], [], []

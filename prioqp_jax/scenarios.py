@@ -12,7 +12,7 @@ The goals are placed so that the formation conflicts with any two goal tasks (no
 sit at the distance the hexagon prescribes between their robots) but not with one: a
 hexagon can be placed anywhere, so T1 and T2 together are realizable (phase 3).
 
-Beyond the paper (issue 6): `safety_radius` adds pairwise collision-avoidance CBF rows (hard,
+Beyond the paper: `safety_radius` adds pairwise collision-avoidance CBF rows (hard,
 above every task; `prioqp_jax.safety`), and `robot="unicycle"` runs differential-drive robots
 through virtual points `ell` ahead of their axles (`dynamics.UnicycleTeam`). For unicycles
 the tasks, the phase outcomes and the recorded `positions` are those of the virtual points

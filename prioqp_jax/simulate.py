@@ -215,7 +215,10 @@ def simulate(scenario: Scenario, config: SimConfig) -> Trajectory:
     return _simulate_jit(scenario, config)
 
 
-def _simulate(scenario: Scenario, config: SimConfig) -> Trajectory:
+def rollout(scenario: Scenario, config: SimConfig) -> Trajectory:
+    """The closed loop of :func:`simulate` as a traceable function (no checks, no jit): for
+    use inside your own ``jit``, ``vmap``, ``grad`` or sharded program. Same arguments and
+    result as :func:`simulate`; call :func:`check_scenario` first outside jit."""
     x0 = scenario.x0
     zero = jnp.zeros((), x0.dtype)
     # The first warm start is an all-zero solution (exactly a cold start), shaped like the
@@ -256,7 +259,7 @@ def _simulate(scenario: Scenario, config: SimConfig) -> Trajectory:
     )
 
 
-_simulate_jit = jax.jit(_simulate, static_argnames="config")
+_simulate_jit = jax.jit(rollout, static_argnames="config")
 
 
 def batched_leaves(tree, in_axes=0) -> list:
@@ -370,7 +373,7 @@ def _simulate_batch_jit(scenarios: Scenario, config: SimConfig, batched: tuple) 
     treedef = jax.tree_util.tree_structure(scenarios)
     # (the in_axes tree travels as a tuple of per-leaf flags: hashable, so jit can key on it)
     in_axes = treedef.unflatten([0 if b else None for b in batched])
-    return jax.vmap(lambda s: _simulate(s, config), in_axes=(in_axes,))(scenarios)
+    return jax.vmap(lambda s: rollout(s, config), in_axes=(in_axes,))(scenarios)
 
 
 def stack_scenarios(scenarios) -> Scenario:

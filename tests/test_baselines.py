@@ -4,6 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import quadprog
+from compiles import compiles
 from hand_reference import qp_rows_with_bounds
 
 from prioqp_jax.baselines import (
@@ -137,6 +138,7 @@ def test_level_matrix_pads_and_collects_unassigned_tasks():
     np.testing.assert_array_equal(lev, level_matrix([[0], [1], [2, 3]], 4))
 
 
+@pytest.mark.slow
 def test_rollout_matches_loop_and_switching_does_not_recompile():
     tasks = hexagon_tasks()
     x0 = jnp.asarray(np.random.default_rng(7).uniform(-2, 2, 12))
@@ -162,11 +164,12 @@ def test_rollout_matches_loop_and_switching_does_not_recompile():
             xs.append(x)
         np.testing.assert_allclose(traj.x, np.stack(xs)[::5], atol=1e-6)
         assert int(traj.failed_steps) == 0
-    before = simulate_baseline._cache_size()
+    before = compiles("simulate_baseline")
     simulate_baseline(scen([(0.0, STACKS[1]), (0.02, STACKS[0])]), sim, "weighted")
-    assert simulate_baseline._cache_size() == before
+    assert compiles("simulate_baseline") == before
 
 
+@pytest.mark.slow
 def test_compare_reports_each_phase_at_its_switch_step(monkeypatch):
     """`prioqp compare`'s final errors are the states at the switch steps even when
     record_every (9) does not divide them (150, 300): those of an every-step rollout."""

@@ -201,7 +201,9 @@ def _fake_montecarlo_result(settings, **kwargs):
     return {"settings": {"mode": settings.mode, "horizon_s": 1.0}, "final_KJ_norm": [0.0],
             "KJ_ratio": [1e-3], "top_level_error": [1e-3], "tolerance": 1e-2,
             "converged_fraction": 1.0, "failed_steps": 0, "compile_s": 0.0, "wall_s": 1.0,
-            "team_steps_per_s": 1.0, "KJ_ratio_quantiles": q, "top_level_error_quantiles": q}
+            "team_steps_per_s": 1.0, "KJ_ratio_quantiles": q, "top_level_error_quantiles": q,
+            "not_converged": {"still moving at T": 0}, "teams_with_all_task_rows_active": 1,
+            "converged_fraction_with_all_task_rows_active": 1.0}
 
 
 def test_montecarlo_both_writes_both_studies_or_neither(tmp_path, monkeypatch):
@@ -238,7 +240,7 @@ def _fake_training(monkeypatch):
     from prioqp_jax.learning.fvi import FVIResult
 
     def train_setup(su, progress=True, snapshot_at=()):
-        d = experiments._input_dim(su)
+        d = experiments.input_dim(su)
         params = jax.jit(lambda key: su.net.init(key, d))(jax.random.PRNGKey(0))
         history = {"loss": [1.0], "residual": [1.0]}
         return FVIResult(params, history, {e: params for e in snapshot_at}, 0.1,

@@ -47,6 +47,7 @@ def _directions(params, key):
     }
 
 
+@pytest.mark.slow
 def test_gradients_match_finite_differences(problem):
     scenario, config = problem
     params = params_of(scenario)

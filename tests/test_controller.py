@@ -121,6 +121,7 @@ def test_task_mask_removes_a_task():
     assert np.linalg.norm(out.u[:6]) > 0.1
 
 
+@pytest.mark.slow
 def test_loop_vmap_and_jit_agree():
     rng = np.random.default_rng(5)
     config = ControllerConfig(single_integrator_team(6), speed_limit=0.5, rate_limit=0.5)

@@ -225,7 +225,7 @@ def test_every_bit_flip_raises_or_loads_identical_J_and_q(name):
     p_hi = p_lo + len(payload)
     # everything outside the payload (framing, magic, header, checksum) bit by bit ...
     bits = [8 * i + b for i in [*range(0, p_lo), *range(p_hi, len(blob))] for b in range(8)]
-    if name != "go-to-goal":  # ... the issue's file whole; the others' headers sampled
+    if name != "go-to-goal":  # ... go-to-goal's file whole; the others' headers sampled
         header_bits = [k for k in bits if lo <= k // 8 < hi]
         keep = set(rng.choice(header_bits, 4000, replace=False).tolist())
         bits = [k for k in bits if not lo <= k // 8 < hi or k in keep]

@@ -49,8 +49,9 @@ def test_realizable_goals_sit_on_a_hexagon():
     assert np.abs(np.linalg.norm(u["goals"][:, 0] - u["goals"][:, 1], axis=-1) - 1).min() > 0
 
 
+@pytest.mark.slow
 def test_cli_writes_study_and_kj_matches_hand(tmp_path):
-    rc = cli.main(["montecarlo", "--teams", "6", "--steps", "30", "--chunk", "4",
+    rc = cli.main(["montecarlo", "--teams", "6", "--dt", "0.1", "--steps", "30", "--chunk", "4",
                    "--out", str(tmp_path), "--no-progress", "--seed", "2"])
     assert rc == 0
     r = json.loads((tmp_path / "montecarlo.json").read_text())
@@ -61,7 +62,15 @@ def test_cli_writes_study_and_kj_matches_hand(tmp_path):
     assert r["failed_steps"] == 0
     assert len(r["final_KJ_norm"]) == 6
     # Oracle: ||K J(x0)|| from the tasks' value functions and priority_matrix directly.
-    s = MonteCarloSettings(teams=6, num_steps=30, seed=2)
+    # Why teams did not converge: every non-converged team in exactly one class
+    nc = r["not_converged"]
+    assert sum(nc.values()) == sum(not c for c in r["converged"])
+    moving = [v > 1e-3 for v in r["final_speed"]]
+    active = [not v for v in r["task_row_inactive_at_T"]]
+    assert r["teams_with_all_task_rows_active"] == sum(active)
+    assert nc["still moving at T"] == sum(
+        m and a and not c for m, a, c in zip(moving, active, r["converged"], strict=True))
+    s = MonteCarloSettings(teams=6, dt=0.1, num_steps=30, seed=2)
     draw = draw_teams(s, jax.random.PRNGKey(2))
     stacks = ordered_partitions()
     for n in (0, 5):
@@ -102,3 +111,16 @@ def test_cli_bad_args_exit_2(argv, tmp_path, capsys):
         cli.main(["montecarlo", "--out", str(tmp_path), *argv])
     assert e.value.code == 2
     assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_teams_that_do_not_converge_are_classified():
+    from prioqp_jax.montecarlo import classify_teams
+
+    converged = np.array([1, 0, 0, 0, 1, 0], bool)
+    moving = np.array([0, 1, 0, 1, 1, 0], bool)
+    inactive = np.array([0, 0, 1, 1, 0, 0], bool)
+    c = classify_teams(converged, moving, inactive)
+    assert c["not_converged"] == {"a task constraint inactive at T": 2,
+                                  "still moving at T": 1, "at rest away from N(K)": 1}
+    assert c["teams_with_all_task_rows_active"] == 4
+    assert c["converged_fraction_with_all_task_rows_active"] == 0.5  # teams 0 and 4 of 0,1,4,5

@@ -167,6 +167,7 @@ def test_nonpositive_hessian_inside_jit_is_a_status():
     assert np.all(np.isfinite(sol.z))
 
 
+@pytest.mark.slow
 def test_loop_vmap_jit_agree():
     rng = np.random.default_rng(3)
     batch = controller_family(rng, 4, 3, 3)
@@ -180,6 +181,7 @@ def test_loop_vmap_jit_agree():
         np.testing.assert_allclose(one.z, jt.z[k], rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_warm_start_is_exact_and_cheaper():
     rng = np.random.default_rng(4)
     batch = controller_family(rng, 200, 6, 4)
@@ -210,6 +212,7 @@ def test_no_recompile_on_new_data():
     assert f._cache_size() == n0
 
 
+@pytest.mark.slow
 def test_cold_start_init_equals_cold_and_scan_carry():
     from prioqp_jax.qp import cold_start
 

@@ -97,6 +97,7 @@ def test_grad_of_controller_like_problem_under_vmap():
         np.testing.assert_allclose(float(g[k, i]), fd, rtol=1e-4, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_warm_start_gets_no_gradient_and_same_value():
     args = _problem(5)
     sol = solve_qp(*args)
@@ -109,6 +110,7 @@ def test_warm_start_gets_no_gradient_and_same_value():
     np.testing.assert_allclose(g_warm, g_cold, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_vmapped_gradient_in_chunks_does_not_depend_on_the_chunking():
     # DEFAULT_CHUNK + 13 problems: the backward under vmap runs in chunks of DEFAULT_CHUNK
     # (the second one padded by repeating the last problem). Each lane's gradient must not

@@ -21,6 +21,7 @@ _solve = jax.jit(jax.vmap(solve_qp))
 _SHAPES = [(2, 2, 2000), (6, 4, 2500), (12, 3, 1500), (4, 6, 1500), (24, 8, 1000), (9, 5, 1500)]
 
 
+@pytest.mark.slow
 def test_controller_family_10k_vs_daqp():
     totals = dict(n=0, agree=0, certified=0, disagree=0, ref_failed=0, flagged=0)
     worst = 0.0
@@ -161,7 +162,7 @@ def test_float32_family_within_1em4():
 
 
 def test_float32_full_l_range_within_1em4():
-    # the family, l down to 1e-6: faces with nearly dependent priority rows are
+    # the controller family, l down to 1e-6: faces with nearly dependent priority rows are
     # re-solved by QR in float32 (the Gram-based point was off by up to 4e-3: 98.6 % within
     # 1e-4 before, 99.7 % after, on the benchmark's sample; here 1973 -> 2000 of 2000)
     rng = np.random.default_rng(33)

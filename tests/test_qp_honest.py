@@ -39,6 +39,7 @@ def _max_for(dtype):
 
 
 @pytest.mark.parametrize("dtype", [F32, F64])
+@pytest.mark.slow
 def test_loose_rows_and_bounds_do_not_change_the_answer(dtype):
     atol = 1e-5 if dtype == F32 else 1e-12
     for loose in [1e3, 1e6, 1e13, 1e30, _max_for(dtype), np.inf]:
@@ -137,6 +138,7 @@ def _check_farkas(G, h, y, A=None, b=None, y_eq=None, lb=None, ub=None, y_lb=Non
 
 
 @pytest.mark.parametrize("dtype", [F32, F64])
+@pytest.mark.slow
 def test_infeasible_problems_are_primal_infeasible_with_a_certificate(dtype):
     # z <= 1 and -z <= -1.01
     G = jnp.array([[1.0], [-1.0]], dtype)

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from prioqp_jax import QPStatus, solve_qp
 from prioqp_jax.qp import solve_qp_batch
@@ -146,6 +147,7 @@ def test_solve_qp_batch_gradient_matches_vmap_gradient():
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_nested_vmap_and_unbatched_arguments():
     rng = np.random.default_rng(6)
     b = controller_family(rng, 12, 2, 3, repeat=0)

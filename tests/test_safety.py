@@ -119,6 +119,7 @@ def _swap_scenario(radius):
     return sc, cfg
 
 
+@pytest.mark.slow
 def test_head_on_swap_never_violates_the_radius():
     r = 0.4
     sc, cfg = _swap_scenario(None)
@@ -138,6 +139,7 @@ def monte_carlo_config(radius, num_steps):
                      dt=0.01, num_steps=num_steps, record_every=1)
 
 
+@pytest.mark.slow
 def test_monte_carlo_batch_has_zero_violations():
     r = 0.3
     traj = simulate_batch(random_hexagon_teams(48, seed=0, min_separation=1.5 * r),
@@ -150,6 +152,7 @@ def test_monte_carlo_batch_has_zero_violations():
     assert int(np.sum(traj.failed_steps)) == 0
 
 
+@pytest.mark.slow
 def test_hexagon_with_safety_radius_keeps_phases_and_distance():
     from test_scenarios import check_phases
 

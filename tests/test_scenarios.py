@@ -68,6 +68,7 @@ def coarse_runs():
 
 
 @pytest.mark.parametrize("every, divisor", [(9, 3), (450, 150)])
+@pytest.mark.slow
 def test_phase_outcomes_are_the_states_at_the_switch_steps(coarse_runs, every, divisor):
     # record_every = 9 or 450 does not divide the switch steps 150 and 300; the outcomes
     # must still be those at steps 150, 300, 450, i.e. those of a run whose recorded

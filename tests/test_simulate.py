@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from compiles import compiles
 
 from prioqp_jax.controller import ControllerConfig, prioritized_control
 from prioqp_jax.dynamics import single_integrator_team
@@ -13,8 +14,6 @@ from prioqp_jax.priority import make_schedule
 from prioqp_jax.simulate import (
     Scenario,
     SimConfig,
-    _simulate_batch_jit,
-    _simulate_jit,
     batched_leaves,
     share_common_leaves,
     simulate,
@@ -63,6 +62,7 @@ def python_loop(sc, config):
     return np.stack(xs)
 
 
+@pytest.mark.slow
 def test_scan_matches_a_python_loop_and_records_frames():
     sc = scenario()
     traj = simulate(sc, CONFIG)
@@ -77,7 +77,7 @@ def test_scan_matches_a_python_loop_and_records_frames():
 def test_vmap_over_teams_matches_single_rollouts_and_does_not_recompile():
     scs = [scenario(seed=s, kappa=k) for s, k in [(1, 1.0), (2, 10.0), (3, 100.0)]]
     batch = simulate_batch(stack_scenarios(scs), CONFIG)
-    compiled = _simulate_batch_jit._cache_size()  # other tests may have compiled others
+    compiled = compiles("_simulate_batch_jit")  # other tests may have compiled others
     assert batch.x.shape == (3, 4, 12)
     for b, sc in enumerate(scs):
         single = simulate(sc, CONFIG)
@@ -85,23 +85,23 @@ def test_vmap_over_teams_matches_single_rollouts_and_does_not_recompile():
     swapped = [(0.0, [[0], [1, 2, 3]]), (0.02, [[2], [0, 1, 3]]), (0.07, [[1, 2, 3], [0]])]
     other = [scenario(seed=s, stacks=swapped) for s in (4, 5, 6)]
     simulate_batch(stack_scenarios(other), CONFIG)
-    assert _simulate_batch_jit._cache_size() == compiled
+    assert compiles("_simulate_batch_jit") == compiled
 
 
 def test_switching_the_stack_or_moving_a_goal_does_not_recompile():
     config = dataclasses.replace(CONFIG, num_steps=10, record_every=10)
-    before = _simulate_jit._cache_size()
+    before = compiles("rollout")
     a = simulate(scenario(0), config)
     b = simulate(scenario(0, goals=np.array([[3.0, 3.0], [-3.0, 3.0], [0.0, -3.0]])), config)
     swapped = [(0.0, [[0], [1], [2, 3]]), (0.02, [[2], [0, 1, 3]]), (0.04, [[3], [2]])]
     c = simulate(scenario(0, stacks=swapped), config)
-    assert _simulate_jit._cache_size() == before + 1
+    assert compiles("rollout") == before + 1
     assert not np.allclose(a.x, b.x) and not np.allclose(a.x, c.x)
 
 
 def test_bad_scenarios_raise_before_tracing():
     sc = scenario()
-    before = _simulate_jit._cache_size()
+    before = compiles("rollout")
     with pytest.raises(ValueError, match="x0"):
         simulate(sc.replace(x0=jnp.zeros(10)), CONFIG)
     with pytest.raises(ValueError, match="kappa"):
@@ -114,9 +114,10 @@ def test_bad_scenarios_raise_before_tracing():
         simulate_batch(sc, CONFIG)
     with pytest.raises(ValueError, match="record_every"):
         SimConfig(controller=CONFIG.controller, dt=0.01, num_steps=10, record_every=3)
-    assert _simulate_jit._cache_size() == before
+    assert compiles("rollout") == before
 
 
+@pytest.mark.slow
 def test_shared_leaves_give_the_broadcast_batch_result():
     """Team-invariant leaves (here the formation's W and the stack schedule) stored once:
     same trajectories as the fully batched batch, and the in_axes tree says which."""
@@ -159,7 +160,7 @@ def test_shared_leaves_give_the_broadcast_batch_result():
 def test_integer_states_and_tasks_for_another_team_raise_before_tracing(change, match):
     """Before: a TypeError from jax.grad (integer x0) or from broadcasting inside the trace."""
     sc = scenario()
-    before = _simulate_jit._cache_size()
+    before = compiles("rollout")
     with pytest.raises(ValueError, match=match):
         simulate(change(sc), CONFIG)
-    assert _simulate_jit._cache_size() == before
+    assert compiles("rollout") == before

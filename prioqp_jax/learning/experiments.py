@@ -19,7 +19,6 @@ sigma = ||L_f1 J||^2 / 2 - L_f0 J).
 from __future__ import annotations
 
 import dataclasses
-import time
 from pathlib import Path
 
 import jax
@@ -252,7 +251,8 @@ def train_setup(su: LearningSetup, progress=True, snapshot_at=()) -> FVIResult:
     )
 
 
-def _input_dim(su: LearningSetup) -> int:
+def input_dim(su: LearningSetup) -> int:
+    """The length of the network's input (its features) for ``su``'s problem."""
     x = su.problem.sampler(jax.random.PRNGKey(0), 1)[0]
     return int(su.net.features(su.problem.task_params, x).shape[-1])
 
@@ -292,7 +292,7 @@ def train_task(
             su.net,
             res.params,
             task=name,
-            input_dim=_input_dim(su),
+            input_dim=input_dim(su),
             fvi=su.fvi.to_dict(),
             cost=su.cost,
             metrics=metrics,
@@ -474,16 +474,3 @@ def plot_double_integrator(result: dict, path):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-
-
-def train_all(out_dir, seed: int = 0, progress: bool = True) -> dict:
-    """Train every paper task into out_dir; returns {name: summary} with a total time.
-
-    The files of all tasks are written together at the end, all or nothing.
-    """
-    t0 = time.perf_counter()
-    with output_set() as outs:
-        out = {name: train_task(name, out_dir, seed=seed, progress=progress, outputs=outs)
-               for name in TASK_NAMES}
-    out["total_wall_time_s"] = time.perf_counter() - t0
-    return out

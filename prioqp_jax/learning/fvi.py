@@ -15,7 +15,7 @@ Hamiltonian  g(x, u) + grad J(x) (f0 + f1 u)  is
 
 so no inner optimisation is needed: the min over u in the Bellman target is exact.
 
-Bellman target. The issue's one-step target J_{k+1}(x) = min_u {g dt + J_k(x + f dt)} has an
+Bellman target. The plain one-step target J_{k+1}(x) = min_u {g dt + J_k(x + f dt)} has an
 O(dt) discretisation bias of its own (a quick trial stalled at ~10 % error at dt = 0.1 and
 ~1 % at dt = 0.01). We use the H-step version of the same backup and integrate it better:
 

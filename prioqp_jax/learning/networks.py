@@ -40,7 +40,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -307,8 +306,3 @@ class ValueNetwork:
             net, task_params = params, None
         s = self.features(task_params, x)
         return self.module().apply({"params": net}, s)
-
-
-def count_params(params) -> int:
-    """Number of scalars in a parameter pytree."""
-    return int(sum(np.size(p) for p in jax.tree_util.tree_leaves(params)))

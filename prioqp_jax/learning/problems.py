@@ -12,7 +12,7 @@ sampler) paired with a `ValueNetwork` and an `FVIConfig`:
 * ``formation`` (Appendix B): six single integrators (12-D), g = c + a E(x) + ||u||^2 with E the
   hexagon formation energy; the network sees the 10 invariant edge features.
 
-Cost constants (the choice the issue asks to document). Appendix B's costs are
+Cost constants. Appendix B's costs are
     formation   g = 1000 - 0.01 (-E - 10 ||u||^2) = 1000 + 0.01 E + 0.1 ||u||^2,
     go-to-goal  g =  100 - 0.01 (-||e||^2 - ||u||^2) = 100 + 0.01 ||e||^2 + 0.01 ||u||^2.
 Divided by the input weight they read c + a q + ||u||^2 with c = 10^4 for both, a = 0.1 for

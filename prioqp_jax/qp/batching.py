@@ -7,8 +7,7 @@ need it, gathered chunk by chunk).
 On a CPU a vmapped ``while_loop`` runs every lane as long as the slowest one, and a big
 batch's loop state falls out of cache; chunks of ``DEFAULT_CHUNK`` problems keep a rare long
 pivot sequence from holding up more than its own chunk and stay in cache (on the paper
-family 64 beat 32 by 5-18 % once a pivot step cost fewer kernels; 48, 96 and 128 or more
-were slower, see benchmarks/README_qp.md). Used by the forward
+family 64 was faster than 32, 48, 96 and 128). Used by the forward
 (``solve_qp_batch`` and the ``vmap`` rule of ``solve_qp``) and by the backward pass.
 """
 

@@ -9,7 +9,7 @@ first (statuses, ``z``, and where ``z`` differs, both against DAQP), then times 
 the working tree's time to the revision's per round (median and range) and of the best
 times. Writes ``ab_revision.json``.
 
-    taskset -c 0 python benchmarks/ab_revision.py --rev HEAD~1 --out results/benchmarks
+    taskset -c 0 python tools/ab_revision.py --rev HEAD~1 --out results/benchmarks
 """
 
 from __future__ import annotations
