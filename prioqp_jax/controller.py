@@ -46,6 +46,7 @@ import jax.numpy as jnp
 
 from prioqp_jax.dynamics import ControlAffine
 from prioqp_jax.qp import QPSolution, solve_qp
+from prioqp_jax.safety import intersect_boxes
 from prioqp_jax.tasks import Task
 
 Array = jnp.ndarray
@@ -359,18 +360,14 @@ def build_qp(
 def input_bounds(config: ControllerConfig, x: Array):
     """``(lo (m,), hi (m,))`` bounds on the input from the speed limit and any input box of
     ``config.safety`` (the tighter of them), or ``(None, None)`` when there are none."""
-    m = config.dynamics.control_dim
-    lo = hi = None
+    boxes = []
     if config.speed_limit is not None:
-        hi = jnp.full((m,), config.speed_limit, x.dtype)
-        lo = -hi
+        hi = jnp.full((config.dynamics.control_dim,), config.speed_limit, x.dtype)
+        boxes.append((-hi, hi))
     box = getattr(config.safety, "input_bounds", None)
     if box is not None:
-        bl, bh = box(config.dynamics, x)
-        if bl is not None:
-            lo = bl if lo is None else jnp.maximum(lo, bl)
-            hi = bh if hi is None else jnp.minimum(hi, bh)
-    return lo, hi
+        boxes.append(box(config.dynamics, x))
+    return intersect_boxes(boxes)
 
 
 def prioritized_control(

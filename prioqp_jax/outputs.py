@@ -8,7 +8,7 @@ Every `prioqp` command writes its files through one `OutputSet`:
     # here every file is in place; after any exception, KeyboardInterrupt included, no
     # target was touched and no temporary is left
 
-Each target gets a temporary ``.NAME.XXXXXXXX.tmp.SUFFIX`` in its own directory (same file
+Each target gets a temporary ``.NAME.<random>.tmp.SUFFIX`` in its own directory (same file
 system, so `os.replace` is atomic; the suffix is kept so that writers which choose a format
 from the name, such as matplotlib's ``savefig``, still do). When the block ends without an
 error every temporary is flushed to disk (``fsync``: a full disk fails there, while the old
@@ -154,9 +154,8 @@ def _fsync_dir(path: Path) -> None:
     except OSError:
         return
     try:
-        os.fsync(fd)
-    except OSError:
-        pass
+        with contextlib.suppress(OSError):
+            os.fsync(fd)
     finally:
         os.close(fd)
 

@@ -209,14 +209,20 @@ class HardConstraints:
     def input_bounds(self, dynamics, x: Array):
         """The tightest ``(lo (m,), hi (m,))`` over the parts that bound the input, or
         ``(None, None)``."""
-        lo = hi = None
-        for p in self.parts:
-            fn = getattr(p, "input_bounds", None)
-            if callable(fn):
-                pl, ph = fn(dynamics, x)
-                lo = pl if lo is None else jnp.maximum(lo, pl)
-                hi = ph if hi is None else jnp.minimum(hi, ph)
-        return lo, hi
+        return intersect_boxes(p.input_bounds(dynamics, x) for p in self.parts
+                               if callable(getattr(p, "input_bounds", None)))
+
+
+def intersect_boxes(boxes) -> tuple:
+    """The intersection ``(lo, hi)`` of boxes ``(lo_k, hi_k)`` (elementwise max / min); a box
+    ``(None, None)`` bounds nothing; ``(None, None)`` when none bounds anything."""
+    lo = hi = None
+    for bl, bh in boxes:
+        if bl is None:
+            continue
+        lo = bl if lo is None else jnp.maximum(lo, bl)
+        hi = bh if hi is None else jnp.minimum(hi, bh)
+    return lo, hi
 
 
 def safety_constraints(

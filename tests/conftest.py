@@ -1,6 +1,7 @@
 """Test configuration: float64 on (the library itself never touches global JAX config), and
 compiled programs released before a worker runs out of memory mappings."""
 
+import functools
 import os
 
 # Tests that need two host devices set this before JAX initialises; everything else
@@ -27,6 +28,7 @@ def _map_count() -> int | None:
         return None
 
 
+@functools.lru_cache(maxsize=1)
 def _map_limit() -> int:
     try:
         with open("/proc/sys/vm/max_map_count") as f:
