@@ -66,8 +66,8 @@ import numpy as np  # noqa: E402
 from prioqp_jax.controller import ControllerConfig, build_qp  # noqa: E402
 from prioqp_jax.distributed import shard_teams, sharded_simulator, team_mesh  # noqa: E402
 from prioqp_jax.dynamics import single_integrator_team  # noqa: E402
+from prioqp_jax.paper.hexagon import HexagonSettings, hexagon_problem  # noqa: E402
 from prioqp_jax.priority import constant_schedule  # noqa: E402
-from prioqp_jax.scenarios import HexagonSettings, hexagon_problem  # noqa: E402
 from prioqp_jax.simulate import (  # noqa: E402
     Scenario,
     SimConfig,

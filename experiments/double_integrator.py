@@ -19,7 +19,7 @@ def main(argv=None) -> int:
     ap.add_argument("--epochs", type=int, default=None)
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)  # entry point: float64 as the CLI does
-    from prioqp_jax.learning.experiments import run_double_integrator
+    from prioqp_jax.paper.double_integrator import run_double_integrator
 
     r = run_double_integrator(args.out, seed=args.seed, iterations=args.epochs)
     m = r["metrics"]

@@ -1,6 +1,6 @@
 """Monte-Carlo study of Proposition 1: realizable and unrealizable stacks.
 
-A thin wrapper around `prioqp montecarlo` (see `prioqp_jax.montecarlo`):
+A thin wrapper around `prioqp montecarlo` (see `prioqp_jax.paper.montecarlo`):
 
     python experiments/montecarlo.py --out results/montecarlo [--teams 10000] [--quick]
 

@@ -23,8 +23,8 @@ import numpy as np  # noqa: E402
 from prioqp_jax.controller import ControllerConfig  # noqa: E402
 from prioqp_jax.dynamics import single_integrator_team  # noqa: E402
 from prioqp_jax.outputs import output_set  # noqa: E402
+from prioqp_jax.paper.hexagon import random_hexagon_teams  # noqa: E402
 from prioqp_jax.safety import min_pair_distance, safety_constraints  # noqa: E402
-from prioqp_jax.scenarios import random_hexagon_teams  # noqa: E402
 from prioqp_jax.simulate import SimConfig, simulate_batch  # noqa: E402
 
 ARENA = ((-2.5, -2.5), (2.5, 2.5))

@@ -15,7 +15,7 @@ import jax
 
 
 def main(argv=None) -> int:
-    from prioqp_jax.learning.problems import TASK_NAMES
+    from prioqp_jax.paper.learning_problems import TASK_NAMES
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", choices=(*TASK_NAMES, "all"), default="all")
@@ -24,7 +24,7 @@ def main(argv=None) -> int:
     ap.add_argument("--epochs", type=int, default=None)
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)  # entry point: float64 as the CLI does
-    from prioqp_jax.learning.experiments import train_task
+    from prioqp_jax.paper.training import train_task
 
     names = TASK_NAMES if args.task == "all" else (args.task,)
     summary = {n: train_task(n, args.out, seed=args.seed, iterations=args.epochs) for n in names}

@@ -6,7 +6,7 @@ stack "T2, T3, T4 above T1". The objective is a weighted sum of the final task v
     L(kappa, goals) = sum_i w_i J_i(x(T)),
 
 differentiated exactly through every QP (implicit KKT VJP) and the lax.scan
-(`prioqp_jax.closed_loop`). We optimize log kappa (kappa > 0) and the three goal positions
+(`prioqp_jax.objectives`). We optimize log kappa (kappa > 0) and the three goal positions
 with Adam, print and plot the objective per iteration, and, as a check, evaluate L on a
 grid of kappa at the initial goals (one vmapped call) to show where the 1-D optimum lies.
 
@@ -30,10 +30,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
-from prioqp_jax.closed_loop import final_task_loss, params_of  # noqa: E402
+from prioqp_jax.objectives import final_task_loss, params_of  # noqa: E402
 from prioqp_jax.outputs import output_set  # noqa: E402
+from prioqp_jax.paper.hexagon import HexagonSettings, hexagon_problem  # noqa: E402
 from prioqp_jax.priority import constant_schedule  # noqa: E402
-from prioqp_jax.scenarios import HexagonSettings, hexagon_problem  # noqa: E402
 from prioqp_jax.simulate import SimConfig  # noqa: E402
 
 

@@ -17,8 +17,8 @@ from prioqp_jax.baselines import (
 )
 from prioqp_jax.controller import ControllerConfig, build_qp, prioritized_control, task_rows
 from prioqp_jax.dynamics import single_integrator_team
+from prioqp_jax.paper.hexagon import hexagon_tasks
 from prioqp_jax.priority import priority_matrix
-from prioqp_jax.scenarios import hexagon_tasks
 from prioqp_jax.simulate import SimConfig
 from prioqp_jax.tasks import go_to_goal_task
 
@@ -173,8 +173,8 @@ def test_rollout_matches_loop_and_switching_does_not_recompile():
 def test_compare_reports_each_phase_at_its_switch_step(monkeypatch):
     """`prioqp compare`'s final errors are the states at the switch steps even when
     record_every (9) does not divide them (150, 300): those of an every-step rollout."""
-    from prioqp_jax import compare
-    from prioqp_jax.scenarios import HexagonSettings, run_hexagon
+    from prioqp_jax.paper import compare
+    from prioqp_jax.paper.hexagon import HexagonSettings, run_hexagon
 
     monkeypatch.setattr(compare, "SCHEMES", ("k-matrix",))  # the K-matrix rollout suffices
     monkeypatch.setattr(compare, "qp_step_times", lambda *a, **k: {"k-matrix": [0.0] * 3})

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -123,7 +124,7 @@ def _assert_unchanged(directory, before):
 def _fake_hexagon_result(settings):
     import numpy as np
 
-    from prioqp_jax.scenarios import HEXAGON_GOALS, HEXAGON_STACKS, HEXAGON_X0, TASK_NAMES
+    from prioqp_jax.paper.hexagon import HEXAGON_GOALS, HEXAGON_STACKS, HEXAGON_X0, TASK_NAMES
     from prioqp_jax.tasks import hexagon_weights
 
     t = [0.0, 15.0, 30.0, 45.0]
@@ -152,12 +153,12 @@ def _raise(error):
 def test_hexagon_failure_after_the_json_keeps_the_previous_results(
     tmp_path, monkeypatch, capsys, failing, error, code
 ):
-    from prioqp_jax import plotting, scenarios
+    from prioqp_jax.paper import figures, hexagon
 
     before = _previous_set(tmp_path, ["hexagon.json", "hexagon_snapshots.png",
                                       "hexagon_values.png"])
-    monkeypatch.setattr(scenarios, "run_hexagon", _fake_hexagon_result)
-    monkeypatch.setattr(plotting, failing, _raise(error))
+    monkeypatch.setattr(hexagon, "run_hexagon", _fake_hexagon_result)
+    monkeypatch.setattr(figures, failing, _raise(error))
     assert main(["hexagon", "--out", str(tmp_path), "--value-functions", "analytic"]) == code
     err = capsys.readouterr().err.strip()
     assert err.startswith("prioqp:") and "\n" not in err
@@ -165,11 +166,11 @@ def test_hexagon_failure_after_the_json_keeps_the_previous_results(
 
 
 def test_hexagon_success_replaces_the_whole_set(tmp_path, monkeypatch):
-    from prioqp_jax import scenarios
+    from prioqp_jax.paper import hexagon
 
     before = _previous_set(tmp_path, ["hexagon.json", "hexagon_snapshots.png",
                                       "hexagon_values.png"])
-    monkeypatch.setattr(scenarios, "run_hexagon", _fake_hexagon_result)
+    monkeypatch.setattr(hexagon, "run_hexagon", _fake_hexagon_result)
     assert main(["hexagon", "--out", str(tmp_path), "--value-functions", "analytic"]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(before)
     assert json.loads((tmp_path / "hexagon.json").read_text())["t"][-1] == 45.0
@@ -178,7 +179,7 @@ def test_hexagon_success_replaces_the_whole_set(tmp_path, monkeypatch):
 
 
 def test_compare_failure_after_the_json_keeps_the_previous_results(tmp_path, monkeypatch):
-    from prioqp_jax import compare, plotting
+    from prioqp_jax.paper import compare, figures
 
     def fake_compare(settings, **kwargs):
         phase = {"final_error": [0.1] * 4, "time_to_converge": [None, 1.0, 2.0, 3.0],
@@ -191,7 +192,7 @@ def test_compare_failure_after_the_json_keeps_the_previous_results(tmp_path, mon
 
     before = _previous_set(tmp_path, ["compare.json", "compare.md", "compare.png"])
     monkeypatch.setattr(compare, "run_compare", fake_compare)
-    monkeypatch.setattr(plotting, "compare_errors", _raise(OSError(28, "disk full")))
+    monkeypatch.setattr(figures, "compare_errors", _raise(OSError(28, "disk full")))
     assert main(["compare", "--out", str(tmp_path), "--value-functions", "analytic"]) == 1
     _assert_unchanged(tmp_path, before)
 
@@ -207,7 +208,7 @@ def _fake_montecarlo_result(settings, **kwargs):
 
 
 def test_montecarlo_both_writes_both_studies_or_neither(tmp_path, monkeypatch):
-    from prioqp_jax import montecarlo
+    from prioqp_jax.paper import montecarlo
 
     names = ["montecarlo.json", "montecarlo_hist.png", "montecarlo_unrealizable.json",
              "montecarlo_unrealizable_hist.png"]
@@ -236,27 +237,27 @@ def test_montecarlo_both_writes_both_studies_or_neither(tmp_path, monkeypatch):
 def _fake_training(monkeypatch):
     import jax
 
-    from prioqp_jax.learning import experiments
     from prioqp_jax.learning.fvi import FVIResult
+    from prioqp_jax.paper import training
 
     def train_setup(su, progress=True, snapshot_at=()):
-        d = experiments.input_dim(su)
+        d = training.input_dim(su)
         params = jax.jit(lambda key: su.net.init(key, d))(jax.random.PRNGKey(0))
         history = {"loss": [1.0], "residual": [1.0]}
         return FVIResult(params, history, {e: params for e in snapshot_at}, 0.1,
                          {"median": 1.0, "mean": 1.0, "rms": 1.0})
 
-    monkeypatch.setattr(experiments, "train_setup", train_setup)
-    monkeypatch.setattr(experiments, "evaluate", lambda su, params: {})
-    return experiments
+    monkeypatch.setattr(training, "train_setup", train_setup)
+    monkeypatch.setattr(training, "evaluate", lambda su, params: {})
+    return training
 
 
 def test_train_all_failure_in_the_last_task_keeps_every_previous_file(tmp_path, monkeypatch):
-    experiments = _fake_training(monkeypatch)
+    training = _fake_training(monkeypatch)
     names = [f"{t}{ext}" for t in ("double-integrator", "go-to-goal", "formation")
              for ext in (".msgpack", ".json", "_training.png")] + ["train_summary.json"]
     before = _previous_set(tmp_path, names)
-    real_plot, calls = experiments.plot_training, []
+    real_plot, calls = training.plot_training, []
 
     def third_plot_fails(history, path, title):
         calls.append(path)
@@ -264,23 +265,25 @@ def test_train_all_failure_in_the_last_task_keeps_every_previous_file(tmp_path, 
             raise OSError(28, "No space left on device")
         real_plot(history, path, title)
 
-    monkeypatch.setattr(experiments, "plot_training", third_plot_fails)
+    monkeypatch.setattr(training, "plot_training", third_plot_fails)
     assert main(["train", "all", "--out", str(tmp_path), "--quiet"]) == 1
     assert len(calls) == 3  # two tasks' checkpoints were written before the failure
     _assert_unchanged(tmp_path, before)
 
 
 def test_double_integrator_failure_in_a_figure_keeps_the_previous_json(tmp_path, monkeypatch):
-    experiments = _fake_training(monkeypatch)
+    training = _fake_training(monkeypatch)
     before = _previous_set(tmp_path, ["double_integrator.json", "double_integrator.png",
                                       "double_integrator_training.png"])
-    monkeypatch.setattr(experiments, "plot_training", _raise(OSError(28, "disk full")))
+    monkeypatch.setattr(training, "plot_training", _raise(OSError(28, "disk full")))
     argv = ["double-integrator", "--out", str(tmp_path), "--epochs", "1", "--quiet"]
     assert main(argv) == 1
     _assert_unchanged(tmp_path, before)
 
 
+LINE = str(Path(__file__).resolve().parents[1] / "experiments" / "scenarios" / "line.toml")
 COMMANDS = {  # each subcommand with valid options that would otherwise start computing
+    "run": ["run", LINE],
     "hexagon": ["hexagon", "--value-functions", "analytic"],
     "compare": ["compare", "--value-functions", "analytic"],
     "montecarlo": ["montecarlo", "--no-progress"],
@@ -292,14 +295,16 @@ COMMANDS = {  # each subcommand with valid options that would otherwise start co
 @pytest.fixture
 def no_computation(monkeypatch):
     """Make every command's computation fail loudly: a bad argument must stop before it."""
-    from prioqp_jax import compare, montecarlo, scenarios
-    from prioqp_jax.learning import experiments
+    from prioqp_jax import scenario
+    from prioqp_jax.paper import compare, hexagon, montecarlo, training
 
     def computed(*args, **kwargs):
         raise AssertionError("the computation started")
 
-    for module, name in [(scenarios, "run_hexagon"), (compare, "run_compare"),
-                         (montecarlo, "run_montecarlo"), (experiments, "train_setup")]:
+    for module, name in [(hexagon, "run_hexagon"), (compare, "run_compare"),
+                         (montecarlo, "run_montecarlo"), (training, "train_setup"),
+                         (scenario, "run_scenario"),
+                         (montecarlo, "run_scenario_montecarlo")]:
         monkeypatch.setattr(module, name, computed)
 
 
@@ -350,7 +355,11 @@ BAD_VALUES = [
     *[("montecarlo", "--seed", v) for v in ["-1", "abc", "1.5", "nan", str(2**63),
                                            "18446744073709551616"]],
     ("montecarlo", "--dtype", "float16"), ("montecarlo", "--mode", "x"),
-    ("montecarlo", "--value-functions", "magic"),
+    ("montecarlo", "--value-functions", "magic"), ("montecarlo", "--scenario", "none.toml"),
+    *[("run", "--fps", v) for v in [*_NUMBER_CLASSES, "0.5", "100"]],
+    *[("run", "--seed", v) for v in ["-1", "abc", str(2**63)]],
+    ("run", "--value-functions", "magic"), ("hexagon", "--fps", "0"),
+    ("hexagon", "--value-functions", "no/such/dir"),
     *[("train", "--seed", v) for v in ["-1", "abc", str(2**63), "18446744073709551616"]],
     *[("train", "--epochs", v) for v in ["-1", "0", "abc", "1.5"]],
     *[("train", "--batch-size", v) for v in ["-1", "0", "abc", "1.5"]],

@@ -24,7 +24,7 @@ SCRIPT = textwrap.dedent(
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     from prioqp_jax.distributed import simulate_sharded
-    from prioqp_jax.montecarlo import (MonteCarloSettings, build_scenarios,
+    from prioqp_jax.paper.montecarlo import (MonteCarloSettings, build_scenarios,
                                        build_shared_scenarios, draw_teams)
 
     assert len(jax.devices()) == 2, jax.devices()
@@ -90,7 +90,7 @@ def test_two_processes_return_what_one_process_returns(tmp_path):
     """`prioqp montecarlo` as two processes on this machine (jax.distributed with a local
     coordinator, the teams sharded over both processes' devices, results gathered through
     CPU collectives): team by team the same study as one process."""
-    from prioqp_jax.montecarlo import MonteCarloSettings, run_montecarlo
+    from prioqp_jax.paper.montecarlo import MonteCarloSettings, run_montecarlo
 
     base = [sys.executable, "-m", "prioqp_jax.cli", "montecarlo", "--teams", "6", "--steps",
             "10", "--dt", "0.05", "--value-functions", "analytic", "--chunk", "6",

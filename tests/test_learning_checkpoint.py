@@ -18,8 +18,7 @@ from prioqp_jax.learning.checkpoint import (
     save_checkpoint,
     validate_header,
 )
-from prioqp_jax.learning.networks import NetworkConfig, RadialFeatures, ValueNetwork
-from prioqp_jax.learning.tasks import (
+from prioqp_jax.learning.learned_tasks import (
     PRETRAINED,
     learned_double_integrator_task,
     learned_formation_task,
@@ -27,6 +26,7 @@ from prioqp_jax.learning.tasks import (
     load_pretrained,
     pretrained_path,
 )
+from prioqp_jax.learning.networks import NetworkConfig, RadialFeatures, ValueNetwork
 
 
 @pytest.fixture

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from prioqp_jax.learning.fvi import FVIConfig, bellman_target, greedy_input, train
-from prioqp_jax.learning.problems import (
+from prioqp_jax.paper.learning_problems import (
     double_integrator_setup,
     go_to_goal_exact_value,
     go_to_goal_setup,
 )
-from prioqp_jax.lqr import double_integrator_lqr
+from prioqp_jax.paper.lqr import double_integrator_lqr
 
 
 @dataclass(frozen=True)

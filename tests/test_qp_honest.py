@@ -289,7 +289,7 @@ def test_an_objective_unbounded_below_is_dual_infeasible():
 
 def _hexagon_f(dtype):
     """The hexagon's four analytic tasks, a state and K, in ``dtype``."""
-    from prioqp_jax.scenarios import HEXAGON_GOALS, hexagon_tasks
+    from prioqp_jax.paper.hexagon import HEXAGON_GOALS, hexagon_tasks
 
     tasks = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype),
                                    hexagon_tasks(np.asarray(HEXAGON_GOALS)))

@@ -8,6 +8,12 @@ from hand_reference import qp_rows_with_bounds
 
 from prioqp_jax.controller import ControllerConfig, build_qp, prioritized_control
 from prioqp_jax.dynamics import single_integrator_team, unicycle_team
+from prioqp_jax.paper.hexagon import (
+    HexagonSettings,
+    hexagon_tasks,
+    random_hexagon_teams,
+    run_hexagon,
+)
 from prioqp_jax.priority import make_schedule, priority_matrix
 from prioqp_jax.safety import (
     ArenaCBF,
@@ -17,7 +23,6 @@ from prioqp_jax.safety import (
     min_pair_distance,
     safety_constraints,
 )
-from prioqp_jax.scenarios import HexagonSettings, hexagon_tasks, random_hexagon_teams, run_hexagon
 from prioqp_jax.simulate import Scenario, SimConfig, simulate, simulate_batch
 from prioqp_jax.tasks import go_to_goal_task
 
@@ -154,7 +159,7 @@ def test_monte_carlo_batch_has_zero_violations():
 
 @pytest.mark.slow
 def test_hexagon_with_safety_radius_keeps_phases_and_distance():
-    from test_scenarios import check_phases
+    from test_paper_hexagon import check_phases
 
     r = 0.3
     res = run_hexagon(HexagonSettings(value_functions="analytic", safety_radius=r))

@@ -7,9 +7,9 @@ import pytest
 
 from prioqp_jax.controller import ControllerConfig, task_rows
 from prioqp_jax.dynamics import UnicycleTeam, unicycle_team
+from prioqp_jax.paper.hexagon import HexagonSettings, run_hexagon
 from prioqp_jax.priority import make_schedule
 from prioqp_jax.safety import safety_constraints
-from prioqp_jax.scenarios import HexagonSettings, run_hexagon
 from prioqp_jax.simulate import Scenario, SimConfig, simulate
 from prioqp_jax.tasks import formation_task, go_to_goal_task, hexagon_weights, on_positions
 
@@ -43,8 +43,8 @@ def test_unicycle_qp_is_the_single_integrator_qp_rotated():
     # single integrators' controller commands
     from prioqp_jax.controller import prioritized_control
     from prioqp_jax.dynamics import single_integrator_team
+    from prioqp_jax.paper.hexagon import hexagon_tasks
     from prioqp_jax.priority import priority_matrix
-    from prioqp_jax.scenarios import hexagon_tasks
 
     rng = np.random.default_rng(1)
     p, th = rng.uniform(-2, 2, 12), rng.uniform(-np.pi, np.pi, 6)
@@ -113,7 +113,7 @@ def test_formation_task_on_positions_ignores_headings():
 
 
 def test_hexagon_unicycle_phase_outcomes():
-    from test_scenarios import check_phases
+    from test_paper_hexagon import check_phases
 
     res = run_hexagon(HexagonSettings(value_functions="analytic", robot="unicycle"))
     check_phases(res)  # measured on the virtual points, the tasks' outputs

@@ -4,9 +4,8 @@ Public API:
     networks   ValueNetwork, NetworkConfig, StateFeatures, RadialFeatures, EdgeFeatures
     fvi        ControlProblem, FVIConfig, train, bellman_target, greedy_input, FVIResult
     checkpoint save_checkpoint, load_checkpoint, Checkpoint
-    tasks      learned_go_to_goal_task, learned_formation_task,
-               learned_double_integrator_task, load_pretrained, pretrained_available
-    experiments train_task, run_double_integrator
+    learned_tasks  learned_go_to_goal_task, learned_formation_task,
+                   learned_double_integrator_task, load_pretrained, pretrained_available
 """
 
 from prioqp_jax.learning.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
@@ -18,19 +17,19 @@ from prioqp_jax.learning.fvi import (
     greedy_input,
     train,
 )
+from prioqp_jax.learning.learned_tasks import (
+    learned_double_integrator_task,
+    learned_formation_task,
+    learned_go_to_goal_task,
+    load_pretrained,
+    pretrained_available,
+)
 from prioqp_jax.learning.networks import (
     EdgeFeatures,
     NetworkConfig,
     RadialFeatures,
     StateFeatures,
     ValueNetwork,
-)
-from prioqp_jax.learning.tasks import (
-    learned_double_integrator_task,
-    learned_formation_task,
-    learned_go_to_goal_task,
-    load_pretrained,
-    pretrained_available,
 )
 
 __all__ = [

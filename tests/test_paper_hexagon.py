@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from prioqp_jax.scenarios import HEXAGON_GOALS, HexagonSettings, run_hexagon
+from prioqp_jax.paper.hexagon import HEXAGON_GOALS, HexagonSettings, run_hexagon
 from prioqp_jax.tasks import hexagon_weights
 
 

@@ -41,8 +41,8 @@ import numpy as np
 from prioqp_jax.controller import ControllerConfig
 from prioqp_jax.dynamics import single_integrator_team
 from prioqp_jax.limits import BASE_BYTES, MAX_STEPS, check_memory, check_seed
+from prioqp_jax.paper.hexagon import NUM_ROBOTS, check_value_functions, hexagon_tasks
 from prioqp_jax.priority import PrioritySchedule, priority_selectors
-from prioqp_jax.scenarios import NUM_ROBOTS, hexagon_tasks
 from prioqp_jax.simulate import Scenario, SimConfig, map_leaves
 from prioqp_jax.tasks import hexagon_weights, worst_edge_error
 
@@ -99,7 +99,8 @@ class MonteCarloSettings:
     Attributes:
         teams: number of random teams N.
         mode: "realizable" or "unrealizable" (see the module docstring).
-        value_functions: "learned" (shipped networks) or "analytic".
+        value_functions: "learned" (shipped networks), "analytic", or a directory of
+            networks written by `prioqp train`.
         dt, num_steps: integration step and number of steps (horizon dt * num_steps).
         chunk: teams per compiled call (progress-bar granularity; a multiple of the
             device count is used).
@@ -134,9 +135,7 @@ class MonteCarloSettings:
             raise ValueError(f"teams must be >= 1, got {self.teams}")
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.value_functions not in ("learned", "analytic"):
-            raise ValueError(f"value_functions must be 'learned' or 'analytic', "
-                             f"got {self.value_functions!r}")
+        check_value_functions(self.value_functions)
         if not 0 < self.dt <= 0.1:
             raise ValueError(f"dt must be in (0, 0.1], got {self.dt}")
         if not 1 <= int(self.num_steps) <= MAX_STEPS:
@@ -349,6 +348,107 @@ def classify_teams(converged, moving, inactive) -> dict:
     }
 
 
+def _run_chunks(fn, first, make_chunk, num_teams: int, chunk: int, mesh, in_axes,
+                config: SimConfig, progress: bool, desc: str) -> dict:
+    """Compile `fn` on `first`, run every chunk of teams, and gather per-team arrays.
+
+    Args:
+        fn: the sharded simulator (`prioqp_jax.distributed.sharded_simulator`).
+        first: the first chunk's batched scenarios (compiled on).
+        make_chunk: ``idx (chunk,) -> scenarios`` for team indices idx (padded with 0).
+
+    Returns:
+        dict of J0, JT (N, M), xT (N, n), speed (N,) (fastest input component at T),
+        inactive (N,) (some task row inactive at T), failed, iters, status, compile_s,
+        wall_s.
+    """
+    from prioqp_jax.distributed import shard_teams, to_host
+
+    t0 = time.perf_counter()
+    compiled = fn.lower(shard_teams(first, mesh, in_axes)).compile()
+    compile_s = time.perf_counter() - t0
+    starts = range(0, num_teams, chunk)
+    if progress:
+        from tqdm import tqdm
+
+        starts = tqdm(starts, desc=desc, unit="chunk")
+    slacks_fn = _final_row_slacks(config, in_axes)
+    J0, JT, xT, speed, inactive, failed, iters, status = [], [], [], [], [], 0, 0, 0
+    wall_s = 0.0
+    for start in starts:
+        idx = np.arange(start, start + chunk)
+        real = idx < num_teams
+        idx = np.where(real, idx, 0)  # pad the last chunk with team 0, dropped below
+        scen = shard_teams(make_chunk(idx), mesh, in_axes)
+        t0 = time.perf_counter()
+        traj = jax.block_until_ready(compiled(scen))
+        wall_s += time.perf_counter() - t0
+        vals = to_host(traj.values).astype(np.float64)[real]
+        J0.append(vals[:, 0])
+        JT.append(vals[:, -1])
+        xT.append(to_host(traj.x).astype(np.float64)[real][:, -1])
+        uT = traj.u[:, -1]
+        speed.append(np.max(np.abs(to_host(uT).astype(np.float64)), axis=1)[real])
+        sl = slacks_fn(scen, traj.x[:, -1], uT, traj.delta[:, -1])
+        inactive.append(np.any(to_host(sl).astype(np.float64) > INACTIVE_SLACK, axis=1)[real])
+        failed += int(to_host(traj.failed_steps)[real].sum())
+        iters = max(iters, int(to_host(traj.max_iterations)[real].max()))
+        status = max(status, int(to_host(traj.status)[real].max()))
+    return {"J0": np.concatenate(J0), "JT": np.concatenate(JT), "xT": np.concatenate(xT),
+            "speed": np.concatenate(speed), "inactive": np.concatenate(inactive),
+            "failed": failed, "iters": iters, "status": status, "compile_s": compile_s,
+            "wall_s": wall_s}
+
+
+def _report(runs: dict, K: np.ndarray, errors: np.ndarray, top: np.ndarray, tolerance: float,
+            num_steps: int) -> dict:
+    """The study's report from `_run_chunks`'s arrays, the final K (N, R, M) of each team,
+    its task errors at T (N, M) and its top-level error (N,)."""
+    N = len(top)
+    kj0 = np.linalg.norm(np.einsum("nrm,nm->nr", K, runs["J0"]), axis=1)
+    kjT = np.linalg.norm(np.einsum("nrm,nm->nr", K, runs["JT"]), axis=1)
+    ratio = kjT / np.maximum(kj0, np.finfo(float).tiny)
+    converged = ratio <= tolerance
+    wall_s = runs["wall_s"]
+
+    def q(a):
+        return {p: float(np.quantile(a, p / 100)) for p in (50, 90, 99, 100)}
+
+    return {
+        "initial_KJ_norm": kj0.tolist(),
+        "final_KJ_norm": kjT.tolist(),
+        "KJ_ratio": ratio.tolist(),
+        "converged": converged.tolist(),
+        "converged_fraction": float(converged.mean()),
+        "tolerance": tolerance,
+        "tolerance_kind": "relative: ||K J(T)|| <= tolerance * ||K J(0)||",
+        "converged_fraction_at": {str(t): float((ratio <= t).mean())
+                                  for t in (1e-1, 1e-2, 1e-3, 1e-4)},
+        "KJ_ratio_quantiles": q(ratio),
+        "top_level_error": top.tolist(),
+        "top_level_error_quantiles": q(top),
+        "top_level_error_meaning": ("max over the stack's top-level tasks of the worst "
+                                    "formation edge error or goal distance at T"),
+        "final_task_errors_median": np.median(errors, axis=0).tolist(),
+        "final_speed": runs["speed"].tolist(),
+        "task_row_inactive_at_T": runs["inactive"].tolist(),
+        **classify_teams(converged, runs["speed"] > MOVING_SPEED, runs["inactive"]),
+        "failed_steps": runs["failed"],
+        "worst_status": runs["status"],
+        "max_qp_iterations": runs["iters"],
+        "compile_s": runs["compile_s"],
+        "wall_s": wall_s,
+        "team_steps_per_s": N * int(num_steps) / wall_s if wall_s > 0 else None,
+        "backend": jax.default_backend(),
+        "jax_version": jax.__version__,
+    }
+
+
+def _chunk_size(requested: int, teams: int, mesh) -> int:
+    chunk = min(int(requested), int(teams))
+    return chunk + (-chunk % mesh.size)
+
+
 def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
                    progress: bool = True, devices=None) -> dict:
     """Run the study and return a JSON-ready dict (see `prioqp montecarlo --help`).
@@ -365,9 +465,9 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
     Returns:
         dict with per-team initial_KJ_norm, final_KJ_norm, top_level_error, stack, kappa,
         l, and the summary keys converged_fraction, tolerance, failed_steps, wall_s,
-        compile_s, and more (see the code).
+        compile_s, and more (see `_report`).
     """
-    from prioqp_jax.distributed import shard_teams, sharded_simulator, team_mesh, to_host
+    from prioqp_jax.distributed import sharded_simulator, team_mesh
 
     mesh = team_mesh(devices)
     check_memory(settings.memory_bytes(mesh.size),
@@ -376,96 +476,104 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
     draw = draw_teams(settings, key)
     config = settings.sim_config()
     N = int(settings.teams)
-    chunk = min(int(settings.chunk), N)
-    chunk += -chunk % mesh.size
+    chunk = _chunk_size(settings.chunk, N, mesh)
     first, in_axes = build_shared_scenarios(draw, settings, np.arange(chunk) % N)
-    fn = sharded_simulator(config, mesh, in_axes)
-
-    t0 = time.perf_counter()
-    first = shard_teams(first, mesh, in_axes)
-    compiled = fn.lower(first).compile()
-    compile_s = time.perf_counter() - t0
-
-    starts = range(0, N, chunk)
-    if progress:
-        from tqdm import tqdm
-
-        starts = tqdm(starts, desc=f"montecarlo ({settings.mode})", unit="chunk")
-    slacks_fn = _final_row_slacks(config, in_axes)
-    J0, JT, xT, speed, inactive, failed, iters, status = [], [], [], [], [], 0, 0, 0
-    wall_s = 0.0
-    for start in starts:
-        idx = np.arange(start, start + chunk)
-        real = idx < N
-        idx = np.where(real, idx, 0)  # pad the last chunk with team 0, dropped below
-        scen = shard_teams(build_shared_scenarios(draw, settings, idx)[0], mesh, in_axes)
-        t0 = time.perf_counter()
-        traj = jax.block_until_ready(compiled(scen))
-        wall_s += time.perf_counter() - t0
-        vals = to_host(traj.values).astype(np.float64)[real]
-        J0.append(vals[:, 0])
-        JT.append(vals[:, -1])
-        xT.append(to_host(traj.x).astype(np.float64)[real][:, -1])
-        uT = traj.u[:, -1]
-        speed.append(np.max(np.abs(to_host(uT).astype(np.float64)), axis=1)[real])
-        sl = slacks_fn(scen, traj.x[:, -1], uT, traj.delta[:, -1])
-        inactive.append(np.any(to_host(sl).astype(np.float64) > INACTIVE_SLACK, axis=1)[real])
-        failed += int(to_host(traj.failed_steps)[real].sum())
-        iters = max(iters, int(to_host(traj.max_iterations)[real].max()))
-        status = max(status, int(to_host(traj.status)[real].max()))
-    J0, JT, xT = np.concatenate(J0), np.concatenate(JT), np.concatenate(xT)
-    speed, inactive = np.concatenate(speed), np.concatenate(inactive)
+    runs = _run_chunks(sharded_simulator(config, mesh, in_axes), first,
+                       lambda idx: build_shared_scenarios(draw, settings, idx)[0], N, chunk,
+                       mesh, in_axes, config, progress, f"montecarlo ({settings.mode})")
 
     upper, lower = stack_tables(ordered_partitions())
     s = draw["stack"]
     K = draw["l"][:, None, None] * lower[s] - upper[s]
-    kj0 = np.linalg.norm(np.einsum("nrm,nm->nr", K, J0), axis=1)
-    kjT = np.linalg.norm(np.einsum("nrm,nm->nr", K, JT), axis=1)
-    ratio = kjT / np.maximum(kj0, np.finfo(float).tiny)
-    converged = ratio <= settings.tolerance
     stacks = ordered_partitions()
-    errors = _task_errors(xT, draw["goals"])
+    errors = _task_errors(runs["xT"], draw["goals"])
     top = np.array([errors[n, list(stacks[s[n]][0])].max() for n in range(N)])
-    team_steps = N * int(settings.num_steps)
-
-    def q(a):
-        return {p: float(np.quantile(a, p / 100)) for p in (50, 90, 99, 100)}
-
     return {
         "settings": {**asdict(settings), "num_devices": mesh.size,
                      "num_processes": jax.process_count(),
                      "qp_tol_used": settings.solver_tol,
                      "dt_convergence_check": DT_CONVERGENCE,
                      "horizon_s": settings.dt * settings.num_steps},
-        "initial_KJ_norm": kj0.tolist(),
-        "final_KJ_norm": kjT.tolist(),
-        "KJ_ratio": ratio.tolist(),
-        "converged": converged.tolist(),
-        "converged_fraction": float(converged.mean()),
-        "tolerance": settings.tolerance,
-        "tolerance_kind": "relative: ||K J(T)|| <= tolerance * ||K J(0)||",
-        "converged_fraction_at": {str(t): float((ratio <= t).mean())
-                                  for t in (1e-1, 1e-2, 1e-3, 1e-4)},
-        "KJ_ratio_quantiles": q(ratio),
-        "top_level_error": top.tolist(),
-        "top_level_error_quantiles": q(top),
-        "top_level_error_meaning": ("max over the stack's top-level tasks of the worst "
-                                    "formation edge error (T1) or goal distance (T2-T4) at T"),
-        "final_task_errors_median": np.median(errors, axis=0).tolist(),
         "stack": [[list(lv) for lv in stacks[i]] for i in s],
         "kappa": draw["kappa"].tolist(),
         "l": draw["l"].tolist(),
-        "final_speed": speed.tolist(),
-        "task_row_inactive_at_T": inactive.tolist(),
-        **classify_teams(converged, speed > MOVING_SPEED, inactive),
-        "failed_steps": failed,
-        "worst_status": status,
-        "max_qp_iterations": iters,
-        "compile_s": compile_s,
-        "wall_s": wall_s,
-        "team_steps_per_s": team_steps / wall_s if wall_s > 0 else None,
-        "backend": jax.default_backend(),
-        "jax_version": jax.__version__,
+        **_report(runs, K, errors, top, settings.tolerance, settings.num_steps),
+    }
+
+
+def scenario_memory_bytes(spec, teams: int, chunk: int, num_devices: int = 1) -> int:
+    """Estimated peak memory of `run_scenario_montecarlo` (bytes): per team its draw and
+    results (4 KiB per 6 robots), per team of a chunk the rollout's buffers (64 KiB per 6
+    robots, as `MonteCarloSettings.memory_bytes` measures for the hexagon)."""
+    per6 = max(1.0, spec.robots.count / 6)
+    chunk = min(int(chunk), int(teams))
+    chunk += -chunk % max(int(num_devices), 1)
+    return int(BASE_BYTES + per6 * (4096 * int(teams) + 65536 * chunk))
+
+
+def run_scenario_montecarlo(spec, teams: int, seed: int = 0, chunk: int = 500,
+                            tolerance: float = 1e-2, value_functions=None,
+                            progress: bool = True, devices=None) -> dict:
+    """The study over N teams drawn from a scenario file (`prioqp montecarlo --scenario`).
+
+    Team n draws what the file marks random (positions, goals, kappa, l, stacks) from
+    ``numpy.random.default_rng([seed, n])``, so a team does not depend on the chunking or
+    the team count. Each team runs the file's schedule over its horizon; the report is the
+    hexagon study's, with K the team's final stack.
+
+    Raises:
+        ValueError: the sizes need more memory than the machine has; a learned network
+            does not fit its task.
+    """
+    from prioqp_jax.distributed import sharded_simulator, team_mesh
+    from prioqp_jax.priority import priority_selectors
+    from prioqp_jax.scenario.build import build_batch, draw_team, num_rows
+    from prioqp_jax.scenario.run import task_errors
+
+    if int(teams) < 1:
+        raise ValueError(f"teams must be >= 1, got {teams}")
+    if not 0 < tolerance < 1:
+        raise ValueError(f"tolerance must be in (0, 1), got {tolerance}")
+    check_seed(seed)
+    mesh = team_mesh(devices)
+    check_memory(scenario_memory_bytes(spec, teams, chunk, mesh.size),
+                 f"teams={teams} with chunk={chunk}")
+    N = int(teams)
+    values = [draw_team(spec, np.random.default_rng([int(seed), n])) for n in range(N)]
+    steps = spec.simulation.num_steps
+    chunk = _chunk_size(chunk, N, mesh)
+
+    def make_chunk(idx):
+        return build_batch(spec, [values[i] for i in idx], value_functions,
+                           record_every=steps)[0]
+
+    first, in_axes, config = build_batch(spec, [values[i % N] for i in range(chunk)],
+                                         value_functions, record_every=steps)
+    runs = _run_chunks(sharded_simulator(config, mesh, in_axes), first, make_chunk, N, chunk,
+                       mesh, in_axes, config, progress, f"montecarlo ({spec.name})")
+    M, R = len(spec.tasks), num_rows(spec)
+    K = np.zeros((N, R, M))
+    for n, v in enumerate(values):
+        upper, lower = priority_selectors(v.stacks[-1], M)
+        K[n, : len(upper)] = v.l * lower - upper
+    pos = runs["xT"][:, : 2 * spec.robots.count].reshape(N, -1, 2)
+    errors = np.stack([task_errors(spec, pos[n], values[n].goals) for n in range(N)])
+    top = np.array([errors[n, list(values[n].stacks[-1][0])].max() for n in range(N)])
+    names = spec.task_names
+    return {
+        "settings": {"scenario": spec.origin, "teams": N, "seed": int(seed),
+                     "chunk": chunk, "tolerance": tolerance, "dt": spec.simulation.dt,
+                     "num_steps": steps, "horizon_s": spec.simulation.horizon,
+                     "dtype": spec.simulation.dtype, "qp_tol_used": spec.controller.qp_tol,
+                     "value_functions": None if value_functions is None
+                     else str(value_functions),
+                     "mode": spec.name, "num_devices": mesh.size,
+                     "num_processes": jax.process_count()},
+        "task_names": list(names),
+        "stack": [[[names[i] for i in lv] for lv in v.stacks[-1]] for v in values],
+        "kappa": [v.kappa for v in values],
+        "l": [v.l for v in values],
+        **_report(runs, K, errors, top, tolerance, steps),
     }
 
 
@@ -515,100 +623,3 @@ def summary_lines(result: dict) -> list[str]:
         + ("n/a" if result["converged_fraction_with_all_task_rows_active"] is None else
            f"{result['converged_fraction_with_all_task_rows_active']:.4f}"),
     ]
-
-
-def _cmd_montecarlo(args) -> int:
-    from prioqp_jax.outputs import check_output_dir, output_set
-
-    multi = args.coordinator is not None
-    if multi != (args.num_processes is not None) or multi != (args.process_id is not None):
-        raise ValueError("--coordinator, --num-processes and --process-id go together")
-    if multi:  # before anything touches a device
-        from prioqp_jax.distributed import initialize
-
-        initialize(args.coordinator, args.num_processes, args.process_id)
-    writer = not multi or args.process_id == 0
-    modes = MODES if args.mode == "both" else (args.mode,)
-    # one settings object per mode, all validated before anything runs
-    runs = [MonteCarloSettings(
-        teams=args.teams, mode=mode, value_functions=args.value_functions,
-        dt=args.dt, num_steps=args.steps, chunk=args.chunk, tolerance=args.tolerance,
-        seed=args.seed, dtype=args.dtype, qp_tol=args.qp_tol,
-    ) for mode in modes]
-    check_memory(runs[0].memory_bytes(jax.device_count()),
-                 f"--teams {args.teams} with --chunk {args.chunk}")
-    if not writer:  # another process of a multi-process run: compute, process 0 writes
-        for s in runs:
-            run_montecarlo(s, progress=False)
-        return 0
-    out = check_output_dir(args.out)
-    with output_set() as outs:  # with --mode both: both studies' files, or none
-        for s in runs:
-            result = run_montecarlo(s, progress=not args.no_progress)
-            name = ("montecarlo.json" if s.mode == "realizable"
-                    else "montecarlo_unrealizable.json")
-            outs.write_json(out / name, result)
-            histogram_figure(result, outs.path(out / name.replace(".json", "_hist.png")))
-            for line in summary_lines(result):
-                print(line, flush=True)
-    print("wrote " + ", ".join(str(p) for p in outs.targets))
-    return 0
-
-
-def add_subcommands(subparsers) -> None:
-    """Register `prioqp montecarlo` on the CLI's subparsers."""
-    from prioqp_jax.argtypes import nonneg_int as _nonneg_int
-    from prioqp_jax.argtypes import output_dir as _output_dir
-    from prioqp_jax.argtypes import positive_float as _positive_float
-    from prioqp_jax.argtypes import positive_int as _positive_int
-    from prioqp_jax.argtypes import qp_tolerance as _qp_tolerance
-    from prioqp_jax.argtypes import seed as _seed
-    from prioqp_jax.argtypes import unit_interval as _unit_interval
-
-    p = subparsers.add_parser(
-        "montecarlo",
-        help="Monte-Carlo study of Proposition 1 over N random teams",
-        description=(
-            "Run N random 6-robot teams (initial positions, goals, priority stacks over the "
-            "4 hexagon tasks, kappa, l) in one jitted, vmapped, device-sharded run and write "
-            "DIR/montecarlo.json (realizable stacks: goals on a random hexagon) and/or "
-            "DIR/montecarlo_unrealizable.json (independent goals), each with a histogram."
-        ),
-    )
-    p.add_argument("--teams", type=_positive_int, default=10_000,
-                   help="number of random teams (default 10000)")
-    p.add_argument("--out", required=True, type=_output_dir,
-                   help="output directory (created if missing)")
-    p.add_argument("--mode", choices=(*MODES, "both"), default="realizable",
-                   help="realizable stacks, unrealizable stacks, or both (default realizable)")
-    p.add_argument("--value-functions", choices=("learned", "analytic"), default="learned",
-                   help="task value functions (default: the shipped learned networks)")
-    p.add_argument("--dt", type=_positive_float, default=DEFAULT_DT,
-                   help=f"step in s, at most 0.1 (default {DEFAULT_DT}: halving it changes "
-                        "the converged fraction by less than one percentage point)")
-    p.add_argument("--steps", type=_positive_int, default=DEFAULT_STEPS,
-                   help=f"number of steps, at most 2**31 - 1 (default {DEFAULT_STEPS}, i.e. "
-                        f"{DEFAULT_DT * DEFAULT_STEPS:g} s)")
-    p.add_argument("--chunk", type=_positive_int, default=500,
-                   help="teams per compiled call (default 500)")
-    p.add_argument("--tolerance", type=_unit_interval, default=1e-2,
-                   help="relative tolerance on ||KJ(T)||/||KJ(0)|| (default 1e-2)")
-    p.add_argument("--qp-tol", type=_qp_tolerance, default=None,
-                   help="what a QP step's SOLVED promises: its largest relative KKT "
-                        "violation, in [1e-14, 0.1] (default 1e-9 in float64, "
-                        "1e-4 in float32)")
-    p.add_argument("--seed", type=_seed, default=0,
-                   help="PRNG seed in [0, 2**63 - 1] (default 0)")
-    p.add_argument("--dtype", choices=("float32", "float64"), default="float64",
-                   help="arithmetic of the rollout (default float64: float32 cannot resolve "
-                        "the slacks of deep stacks and reports INACCURATE steps)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
-                   help="run as one of several processes (hosts): process 0's address; "
-                        "with --num-processes and --process-id, one command per process; "
-                        "process 0 writes the files")
-    p.add_argument("--num-processes", type=_positive_int, default=None,
-                   help="processes of a multi-process run")
-    p.add_argument("--process-id", type=_nonneg_int, default=None,
-                   help="this process's id in [0, --num-processes)")
-    p.set_defaults(func=_cmd_montecarlo)

@@ -1,7 +1,6 @@
 """Appendix A experiment and the CLI subcommands: min-norm vs LQR (Riccati oracle), the
 greedy policy approaching LQR with epochs, JSON outputs, argument errors."""
 
-import argparse
 import json
 
 import jax
@@ -9,11 +8,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from prioqp_jax.cli.parser import build_parser
 from prioqp_jax.dynamics import double_integrator
-from prioqp_jax.learning import commands, load_checkpoint
-from prioqp_jax.learning.experiments import min_norm_input, run_double_integrator
-from prioqp_jax.learning.tasks import learned_double_integrator_task, learned_go_to_goal_task
-from prioqp_jax.lqr import double_integrator_lqr
+from prioqp_jax.learning import load_checkpoint
+from prioqp_jax.learning.learned_tasks import (
+    learned_double_integrator_task,
+    learned_go_to_goal_task,
+)
+from prioqp_jax.paper.double_integrator import min_norm_input, run_double_integrator
+from prioqp_jax.paper.lqr import double_integrator_lqr
 
 
 def test_min_norm_with_riccati_value_is_lqr():
@@ -62,9 +65,7 @@ def test_double_integrator_experiment(tmp_path):
 
 
 def _parser():
-    p = argparse.ArgumentParser(prog="prioqp")
-    commands.add_subcommands(p.add_subparsers(dest="command"))
-    return p
+    return build_parser()
 
 
 def test_cli_train_writes_a_loadable_checkpoint(tmp_path, capsys):

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from prioqp_jax.lqr import double_integrator_lqr, lqr_policy, quadratic_value, solve_lqr
+from prioqp_jax.paper.lqr import double_integrator_lqr, lqr_policy, quadratic_value, solve_lqr
 
 
 def test_double_integrator_closed_form():

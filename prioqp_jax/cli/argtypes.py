@@ -123,3 +123,28 @@ slack_weight = bounded_float(1e-2, 1e4, "the range the QP solver is tested on")
 speed_bound = bounded_float(1e-3, 1e3, "units per second")
 qp_tolerance = bounded_float(1e-14, 0.1, "a relative KKT tolerance (float32 needs >= 1.2e-6)")
 repeats = int_at_most(1000)
+
+
+def value_functions(text: str) -> str:
+    """"learned", "analytic", or a directory of networks written by `prioqp train`."""
+    if text in ("learned", "analytic"):
+        return text
+    from pathlib import Path
+
+    if not Path(text).is_dir():
+        raise argparse.ArgumentTypeError(
+            f"expected 'learned', 'analytic' or a directory of checkpoints written by "
+            f"`prioqp train`, got {text!r} (no such directory)")
+    return text
+
+
+def scenario_file(text: str) -> str:
+    """A scenario file that exists (its keys are checked by the command, before it runs)."""
+    from pathlib import Path
+
+    if not Path(text).is_file():
+        raise argparse.ArgumentTypeError(f"no scenario file {text!r}")
+    return text
+
+
+frame_rate = bounded_float(1, 60, "frames per second")

@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from prioqp_jax.closed_loop import ClosedLoopParams, final_task_loss, params_of, with_params
-from prioqp_jax.scenarios import HexagonSettings, hexagon_problem
+from prioqp_jax.objectives import ClosedLoopParams, final_task_loss, params_of, with_params
+from prioqp_jax.paper.hexagon import HexagonSettings, hexagon_problem
 from prioqp_jax.simulate import SimConfig
 
 pytest.importorskip("flax")

@@ -133,26 +133,29 @@ def learned_go_to_goal_task(robot: int, goal, num_robots: int, params=None, name
 
 
 def learned_formation_task(W=None, params=None, name: str = "formation") -> Task:
-    """The hexagon formation task with the learned value network (6 robots, 12-D state).
+    """A formation task with a learned value network (default: the shipped hexagon's).
 
     J(x) = net(s(x)) with s the edge features (||x_i - x_j||^2 - W_ij^2) / scale: zero on
     every rotated/translated/reflected hexagon, positive elsewhere, invariant to rigid
     motions. q(x) = a E(x; W) with the trained cost's a.
 
     Args:
-        W: (6, 6) desired distances; must be the matrix the network was trained for
-            (default: `tasks.hexagon_weights()`).
+        W: (N, N) desired distances; must be the matrix the network was trained for
+            (default: the checkpoint's, the paper's hexagon for the shipped network).
         params: None (shipped network), a Checkpoint, or flax params of the shipped net.
     Raises:
         ValueError: W differs from the training W, or params do not fit the network.
     """
     net, flax_params, cost = _resolve("formation", params, len(hexagon_edges()))
-    W = hexagon_weights() if W is None else np.asarray(W, dtype=float)
     W_trained = np.asarray(cost.get("W", hexagon_weights()), dtype=float)
+    W = W_trained if W is None else np.asarray(W, dtype=float)
     if W.shape != W_trained.shape or not np.allclose(W, W_trained):
+        what = (f"{W_trained.shape[0]} robots" if W.shape != W_trained.shape
+                else "another graph")
         raise ValueError(
-            "learned_formation_task: W differs from the formation the network was trained "
-            "for (the paper's hexagon); train a network for this W or use tasks.formation_task"
+            f"the formation network was trained for {what} (W {W_trained.shape[0]}x"
+            f"{W_trained.shape[0]}), not this formation (W {W.shape[0]}x{W.shape[0]}); "
+            f"train a network for this W or use tasks.formation_task"
         )
     return Task(
         value_fn=net,

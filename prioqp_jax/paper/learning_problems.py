@@ -250,17 +250,58 @@ def go_to_goal_setup(
     return LearningSetup("go-to-goal", net, problem, fvi, cost)
 
 
+def formation_realization(W, seed: int = 0, iterations: int = 3000) -> np.ndarray:
+    """(N, 2) positions whose distances on W's edges are W's lengths (as near as the graph
+    allows), centred: the formation's shape, found by gradient descent on the formation
+    energy from a seeded random start. Robots on no edge stay at the origin."""
+    W = np.asarray(W, float)
+    n = W.shape[0]
+    edges = [(i, j) for i in range(n) for j in range(i + 1, n) if W[i, j] > 0]
+    if not edges:
+        raise ValueError("the formation has no edge (W is all zero)")
+    i, j = np.array(edges).T
+    d = W[i, j]
+    rng = np.random.default_rng(seed)
+    P = rng.normal(size=(n, 2)) * d.mean()
+    step = 0.05 / max(d.max() ** 2, 1e-12)
+    for _ in range(iterations):
+        diff = P[i] - P[j]
+        r = (diff * diff).sum(1) - d * d  # gradient of sum (|p_i - p_j|^2 - W_ij^2)^2 / 4
+        g = np.zeros_like(P)
+        np.add.at(g, i, r[:, None] * diff)
+        np.add.at(g, j, -r[:, None] * diff)
+        P -= step * g
+    on = np.zeros(n, bool)
+    on[i] = on[j] = True
+    P[on] -= P[on].mean(0)
+    P[~on] = 0.0
+    return P
+
+
 def formation_setup(
     fvi: FVIConfig | None = None,
     W=None,
     cost_constant: float = COST_CONSTANT,
     state_weight: float = FORMATION_STATE_WEIGHT,
+    shape=None,
 ) -> LearningSetup:
-    """Appendix B hexagon formation, 6 robots (12-D team state)."""
+    """Appendix B's formation task for a graph W (default: the paper's hexagon, 6 robots).
+
+    Args:
+        W: (N, N) desired distances, 0 = no edge; the team state is (2N,).
+        shape: (N, 2) a realisation of W (the sampler draws states around it); default
+            the regular hexagon for the paper's W, else `formation_realization(W)`. NaN
+            rows (robots outside the formation) are placed at the origin.
+    """
     W = hexagon_weights() if W is None else np.asarray(W, float)
     n_rob = W.shape[0]
-    if n_rob != 6 or not np.allclose(W, hexagon_weights()):
-        raise ValueError("formation_setup trains the paper's hexagon (W = hexagon_weights())")
+    if W.ndim != 2 or W.shape != (n_rob, n_rob) or not np.allclose(W, W.T) or np.any(W < 0):
+        raise ValueError(f"W must be a symmetric non-negative (N, N) matrix, got shape "
+                         f"{W.shape}")
+    if shape is None:
+        paper = W.shape == (6, 6) and np.allclose(W, hexagon_weights())
+        shape = hexagon_shape() if paper else formation_realization(W)
+    shape = np.nan_to_num(np.asarray(shape, float), nan=0.0)
     Wt = tuple(map(tuple, W.tolist()))
     sys = single_integrator_team(n_rob)
     problem = ControlProblem(
@@ -269,7 +310,7 @@ def formation_setup(
         constant_cost=float(cost_constant),
         input_weight=input_matrix_tuple(1.0, 2 * n_rob),
         goal_tol=1e-4,
-        sampler=FormationSampler(tuple(map(tuple, hexagon_shape().tolist()))),
+        sampler=FormationSampler(tuple(map(tuple, shape.tolist()))),
         task_params={"W": jnp.asarray(W)},
     )
     net = ValueNetwork(

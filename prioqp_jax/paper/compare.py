@@ -41,18 +41,18 @@ from prioqp_jax.baselines import (
 )
 from prioqp_jax.controller import prioritized_control
 from prioqp_jax.limits import BASE_BYTES, check_memory
-from prioqp_jax.priority import priority_matrix
-from prioqp_jax.safety import min_pair_distance
-from prioqp_jax.scenarios import (
+from prioqp_jax.paper.hexagon import (
     HEXAGON_DURATION,
     HEXAGON_GOALS,
     HEXAGON_STACKS,
     NUM_ROBOTS,
     TASK_NAMES,
     HexagonSettings,
-    frame_index,
     hexagon_problem,
 )
+from prioqp_jax.priority import priority_matrix
+from prioqp_jax.safety import min_pair_distance
+from prioqp_jax.scenario.run import frame_index
 from prioqp_jax.simulate import SimConfig, simulate
 from prioqp_jax.tasks import hexagon_weights, worst_edge_error
 
@@ -256,73 +256,3 @@ def markdown_table(result: dict) -> str:
         lines.append(f"| {s} | {r['failed_steps']} | {r['max_qp_iterations']} | "
                      f"{r['rollout_wall_s']:.1f} | {r['compile_s']:.1f} |")
     return "\n".join(lines) + "\n"
-
-
-def _cmd_compare(args) -> int:
-    from prioqp_jax import plotting
-    from prioqp_jax.outputs import check_output_dir, output_set
-
-    settings = HexagonSettings(
-        value_functions=args.value_functions, l=args.l, kappa=args.kappa, dt=args.dt,
-        speed_limit=args.speed_limit, record_every=args.record_every,
-        safety_radius=args.safety_radius, robot=args.robot,
-    )
-    check_memory(compare_memory_bytes(settings),
-                 f"--dt {args.dt} with --record-every {args.record_every}")
-    out = check_output_dir(args.out)
-    print(f"compare: hexagon ({settings.num_steps} steps, {settings.robot}) under "
-          f"{', '.join(SCHEMES)} ...", flush=True)
-    result = run_compare(settings, timing_states=args.timing_states, repeats=args.repeats)
-    table = markdown_table(result)
-    with output_set() as outs:
-        outs.write_json(out / "compare.json", result)
-        outs.write_text(out / "compare.md", table)
-        plotting.compare_errors(result, outs.path(out / "compare.png"))
-    print(table)
-    print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}, {out / 'compare.png'}")
-    return 0
-
-
-def add_subcommands(subparsers) -> None:
-    """Register `prioqp compare` (called by `prioqp_jax.cli`)."""
-    from prioqp_jax.argtypes import output_dir as _output_dir
-    from prioqp_jax.argtypes import positive_float as _positive_float
-    from prioqp_jax.argtypes import positive_int as _positive_int
-    from prioqp_jax.argtypes import repeats as _repeats
-    from prioqp_jax.argtypes import slack_ratio as _slack_ratio
-    from prioqp_jax.argtypes import slack_weight as _slack_weight
-    from prioqp_jax.argtypes import speed_bound as _speed_bound
-
-    p = subparsers.add_parser(
-        "compare",
-        help="the hexagon experiment under the K-matrix, lexicographic and weighted schemes",
-        description=(
-            "Run the hexagon experiment with the paper's K-matrix controller, a strict "
-            "lexicographic (one QP per level) controller and a weighted-sum controller. "
-            "Writes DIR/compare.json, DIR/compare.md (per phase: each task's final error, "
-            "time to converge, QP time per step) and DIR/compare.png."
-        ),
-    )
-    p.add_argument("--out", required=True, type=_output_dir,
-                   help="output directory (created if missing)")
-    p.add_argument("--value-functions", choices=("learned", "analytic"), default=None,
-                   help="task value functions (default: learned when shipped)")
-    p.add_argument("--l", type=_slack_ratio, default=1e-3,
-                   help="slack ratio l in [1e-6, 0.5] (default 1e-3)")
-    p.add_argument("--kappa", type=_slack_weight, default=10.0,
-                   help="slack weight in [1e-2, 1e4] (default 10)")
-    p.add_argument("--dt", type=_positive_float, default=1e-3,
-                   help="step in s, at most 0.1; must divide 15, 30 and 45 s (default 1e-3)")
-    p.add_argument("--speed-limit", type=_speed_bound, default=0.5,
-                   help="per-component speed bound in [1e-3, 1e3] (default 0.5)")
-    p.add_argument("--record-every", type=_positive_int, default=50,
-                   help="steps between recorded frames (default 50)")
-    p.add_argument("--safety-radius", type=_positive_float, default=None, metavar="R",
-                   help="pairwise CBF safety radius (default: off)")
-    p.add_argument("--robot", choices=("single-integrator", "unicycle"),
-                   default="single-integrator", help="robot model (default single-integrator)")
-    p.add_argument("--timing-states", type=_positive_int, default=32,
-                   help="states per phase timed for the QP time per step (default 32)")
-    p.add_argument("--repeats", type=_repeats, default=3,
-                   help="timing repeats, best kept, at most 1000 (default 3)")
-    p.set_defaults(func=_cmd_compare)

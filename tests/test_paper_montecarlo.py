@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from prioqp_jax import cli
-from prioqp_jax.montecarlo import (
+from prioqp_jax.paper.hexagon import hexagon_tasks
+from prioqp_jax.paper.montecarlo import (
     MonteCarloSettings,
     build_scenarios,
     draw_teams,
@@ -16,7 +17,6 @@ from prioqp_jax.montecarlo import (
     stack_tables,
 )
 from prioqp_jax.priority import priority_matrix
-from prioqp_jax.scenarios import hexagon_tasks
 
 
 def test_ordered_partitions_count_and_uniqueness():
@@ -114,7 +114,7 @@ def test_cli_bad_args_exit_2(argv, tmp_path, capsys):
 
 
 def test_teams_that_do_not_converge_are_classified():
-    from prioqp_jax.montecarlo import classify_teams
+    from prioqp_jax.paper.montecarlo import classify_teams
 
     converged = np.array([1, 0, 0, 0, 1, 0], bool)
     moving = np.array([0, 1, 0, 1, 1, 0], bool)

@@ -7,14 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from prioqp_jax.learning.experiments import evaluate_double_integrator
-from prioqp_jax.learning.problems import go_to_goal_exact_value, hexagon_shape
-from prioqp_jax.learning.tasks import (
+from prioqp_jax.learning.learned_tasks import (
     learned_double_integrator_task,
     learned_formation_task,
     learned_go_to_goal_task,
     load_pretrained,
 )
+from prioqp_jax.paper.learning_problems import go_to_goal_exact_value, hexagon_shape
+from prioqp_jax.paper.training import evaluate_double_integrator
 from prioqp_jax.tasks import Task, hexagon_weights
 
 
@@ -89,7 +89,7 @@ def test_formation_task_is_a_clf_candidate():
 
 
 def test_bad_arguments():
-    with pytest.raises(ValueError, match="W differs"):
+    with pytest.raises(ValueError, match="trained for another graph"):
         learned_formation_task(2 * hexagon_weights())
     with pytest.raises(ValueError, match="do not match|shape"):
         learned_go_to_goal_task(0, jnp.zeros(2), 6, params={"wrong": jnp.zeros(3)})
@@ -102,7 +102,7 @@ def test_bad_arguments():
 def test_hexagon_phase_outcomes_with_learned_tasks():
     # Must show: the paper's three phases on the shipped learned value functions (dt = 5 ms
     # instead of the reference 1 ms to keep the test short; same outcomes).
-    from prioqp_jax.scenarios import HexagonSettings, run_hexagon
+    from prioqp_jax.paper.hexagon import HexagonSettings, run_hexagon
 
     r = run_hexagon(HexagonSettings(value_functions="learned", dt=0.005, record_every=10))
     assert r["failed_steps"] == 0

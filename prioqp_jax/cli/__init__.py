@@ -1,0 +1,77 @@
+"""The `prioqp` console script.
+
+    prioqp hexagon --out DIR          the paper's Fig. 2 experiment (JSON + two PNGs)
+    prioqp <command> --help           every command's options
+
+Bad arguments exit with status 2 and a one-line message on stderr, before any work starts.
+Result files are written all or nothing (`prioqp_jax.outputs`): a failure while writing
+them exits with status 1, Ctrl-C with 130, and either leaves the previous files as they were.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from prioqp_jax.cli.parser import build_parser
+
+
+def _default_value_functions() -> str:
+    try:
+        from prioqp_jax.learning import pretrained_available
+    except ImportError:
+        return "analytic"
+    return "learned" if pretrained_available() else "analytic"
+
+
+def main(argv=None) -> int:
+    """Parse `argv` (default: sys.argv[1:]), run the subcommand, return its exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    if args.command in ("hexagon", "compare") and args.value_functions is None:
+        args.value_functions = _default_value_functions()
+
+    import jax
+
+    from prioqp_jax.outputs import OutputWriteError
+
+    # The experiments run in float64. A scoped switch, not global config: importing or
+    # calling main() leaves the caller's JAX settings as they were.
+    try:
+        with jax.enable_x64(True):
+            return int(args.func(args) or 0)
+    except ValueError as e:
+        print(f"prioqp: error: {e}", file=sys.stderr)
+        return 2
+    except OutputWriteError as e:
+        # every command writes through prioqp_jax.outputs: the previous files are intact
+        print(f"prioqp: error: {e} (no result file was replaced)", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("prioqp: interrupted (result files are all new or all as they were)",
+              file=sys.stderr)
+        return 130
+
+
+def console_main() -> None:
+    """The `prioqp` console script: `main`, then exit with its status.
+
+    After Ctrl-C the process ends at once (`os._exit`, streams flushed) instead of running
+    the interpreter's shutdown: an XLA compilation or computation cut short by the
+    interrupt can leave threads behind that crash that shutdown (a segmentation fault
+    instead of exit status 130). The result files were already dealt with by then.
+    """
+    try:
+        code = main()
+    except KeyboardInterrupt:  # before main's own handler was reached (e.g. imports)
+        print("prioqp: interrupted (no result file was written)", file=sys.stderr)
+        code = 130
+    if code == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
