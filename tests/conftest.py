@@ -1,8 +1,23 @@
-"""Test configuration: float64 on (the library itself never touches global JAX config), and
-compiled programs released before a worker runs out of memory mappings."""
+"""Test configuration: float64 on (the library itself never touches global JAX config),
+compiled programs kept on disk, and released from memory before a worker runs out of
+memory mappings."""
 
 import functools
 import os
+from pathlib import Path
+
+# XLA compilation is most of the suite's time (a solve_qp program: ~2 s to trace, ~6 s to
+# compile; a closed-loop rollout ~15 s). JAX's persistent compilation cache keeps every
+# program that took over a second on disk, so a program compiled by one test worker, by
+# a subprocess, or again after `jax.clear_caches()` below is loaded instead (6.7 s -> 2.0 s
+# for a solve_qp program), and so is every program of an earlier run on this machine.
+# The key is the program and the compiler's flags and version: a change to the code is a
+# new entry. Environment variables, so that the tests' subprocesses use it too; set
+# JAX_ENABLE_COMPILATION_CACHE=false to run without it.
+_CACHE_DIR = Path(__file__).resolve().parents[1] / ".cache" / "jax-compilation"
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE_DIR))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 2**30))  # LRU, bytes
 
 # Tests that need two host devices set this before JAX initialises; everything else
 # runs on one CPU device as CI does.
