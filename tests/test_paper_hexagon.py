@@ -44,6 +44,16 @@ def test_hexagon_phase_outcomes_analytic(analytic_run):
     check_phases(analytic_run)
 
 
+def test_the_scenario_file_reproduces_the_published_phase_outcomes(analytic_run):
+    """`prioqp hexagon` runs prioqp_jax/paper/hexagon.toml; its outcomes are the README's
+    table (the paper's experiment as it ran before it became a file), to three decimals."""
+    published = [(2.903, [0.002, 0.001, 0.001]), (0.016, [1.973, 1.378, 1.269]),
+                 (0.017, [0.013, 2.894, 2.787])]
+    for phase, (edge, goals) in zip(analytic_run["phases"], published, strict=True):
+        assert abs(phase["worst_edge_error"] - edge) <= 5e-4, phase
+        np.testing.assert_allclose(phase["goal_distance"], goals, atol=5e-4)
+
+
 def test_hexagon_result_has_the_documented_keys(analytic_run):
     r = analytic_run
     T = len(r["t"])

@@ -149,6 +149,7 @@ def test_a_random_stack_covers_its_tasks_with_enough_levels():
     (TRIANGLE.replace("[simulation]", "[controller]\nkappa = -1\n[simulation]"),
      "key 'controller.kappa': expected values in [1e-2, 1e4], got -1"),
     ("robots = [", "not valid TOML"),
+    (TRIANGLE.replace('name = "triangle"', 'name = "../escape"', 1), "key 'name': expected a file"),
 ])
 def test_a_bad_file_gets_one_line_naming_the_key_and_exit_2(tmp_path, capsys, monkeypatch,
                                                             text, message):

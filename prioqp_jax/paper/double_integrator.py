@@ -25,15 +25,8 @@ import numpy as np
 
 from prioqp_jax.learning.fvi import greedy_input
 from prioqp_jax.outputs import output_set
+from prioqp_jax.paper import training
 from prioqp_jax.paper.lqr import double_integrator_lqr
-from prioqp_jax.paper.training import (
-    check_training_memory,
-    configure,
-    evaluate_double_integrator,
-    float_dtype,
-    plot_training,
-    train_setup,
-)
 
 Array = jnp.ndarray
 
@@ -107,13 +100,13 @@ def run_double_integrator(
     Returns:
         the JSON dict.
     """
-    fl = float_dtype()
-    su = configure("double-integrator", seed, iterations, **fvi_kw)
-    check_training_memory(su)
+    fl = training.float_dtype()
+    su = training.configure("double-integrator", seed, iterations, **fvi_kw)
+    training.check_training_memory(su)
     epochs = sorted({int(e) for e in record_epochs if 1 <= int(e) <= su.fvi.iterations})
     if su.fvi.iterations not in epochs:
         epochs.append(su.fvi.iterations)
-    res = train_setup(su, progress=progress, snapshot_at=tuple(epochs))
+    res = training.train_setup(su, progress=progress, snapshot_at=tuple(epochs))
     sys_, net, prob = su.problem.dynamics, su.net, su.problem
     lqr = double_integrator_lqr()
     P, K = jnp.asarray(lqr.P, fl), jnp.asarray(lqr.K, fl)
@@ -179,7 +172,7 @@ def run_double_integrator(
             "min_norm_exact_u_error_rel": u_err(sim["min_norm_exact"][1]),
             "min_norm_learned_u_error_rel": u_err(sim["min_norm_learned"][1]),
             "rl_policy_u_error_rel": {str(r["epochs"]): r["u_error_rel"] for r in rl},
-            "value_fit": evaluate_double_integrator(net, learned, box=su.cost["box"]),
+            "value_fit": training.evaluate_double_integrator(net, learned, box=su.cost["box"]),
             "final_bellman_residual": res.final_residual,
             "training_wall_time_s": res.wall_time,
             "dtype": str(np.dtype(fl)),
@@ -192,8 +185,9 @@ def run_double_integrator(
         outs.write_json(out / "double_integrator.json", result)
         if plot:
             plot_double_integrator(result, outs.path(out / "double_integrator.png"))
-            plot_training(res.history, outs.path(out / "double_integrator_training.png"),
-                          "FVI: double integrator")
+            training.plot_training(res.history,
+                                   outs.path(out / "double_integrator_training.png"),
+                                   "FVI: double integrator")
     return result
 
 

@@ -233,7 +233,7 @@ def build(spec: ScenarioSpec, values: TeamValues | None = None, value_functions=
 
 
 def build_batch(spec: ScenarioSpec, values, value_functions=None,
-                record_every: int | None = None, num_steps: int | None = None):
+                record_every: int | None = None):
     """Teams of one file as one batch for `simulate_batch` / `prioqp_jax.distributed`.
 
     Every team has the same tasks but its own initial state, goals, kappa, l and stacks;
@@ -244,7 +244,7 @@ def build_batch(spec: ScenarioSpec, values, value_functions=None,
         spec: the checked scenario.
         values: sequence of B `TeamValues` (e.g. `draw_team` with B generators).
         value_functions: directory of `prioqp train` checkpoints for the learned tasks.
-        record_every, num_steps: rollout settings (default: the file's).
+        record_every: steps between recorded frames (default: the file's).
 
     Returns:
         ``(scenarios, in_axes, config)``: the batched `Scenario`, its vmap in_axes tree
@@ -277,9 +277,4 @@ def build_batch(spec: ScenarioSpec, values, value_functions=None,
                          kappa=jnp.asarray([v.kappa for v in values], dtype))
     in_axes = Scenario(x0=0, tasks=tuple(task_axes),
                        schedule=jax.tree_util.tree_map(lambda _: 0, schedule), kappa=0)
-    config = sim_config(spec, record_every)
-    if num_steps is not None:
-        config = SimConfig(config.controller, config.dt, int(num_steps),
-                           record_every=int(num_steps) if record_every is None
-                           else record_every)
-    return scenarios, in_axes, config
+    return scenarios, in_axes, sim_config(spec, record_every)

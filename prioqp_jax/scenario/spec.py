@@ -4,7 +4,8 @@
 `ValueError`) with one line naming the key and what was expected, before anything is
 computed. The keys (robots are numbered from 1 in files, as in the paper):
 
-    name, description, seed          strings; seed (default 0) for the file's random draws
+    name, description, seed          name (names the output files: letters, digits, . _ -),
+                                     free text, and the seed of the file's random draws (0)
     [robots]  count                  N >= 1
               model                  "single-integrator" (default) or "unicycle"
               positions              [[x, y], ...] (N of them), or a draw
@@ -43,6 +44,7 @@ team by `prioqp montecarlo --scenario`.
 from __future__ import annotations
 
 import math
+import re
 import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -449,6 +451,9 @@ def parse_scenario(data: dict, origin: str = "scenario", base: Path | None = Non
     """Check a scenario given as the dict a TOML file parses to; see `load_scenario`."""
     top = _Reader(data, "", origin)
     name = top.string("name", "scenario")
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}", name):
+        top.fail("name", "a file-name-safe name (letters, digits, '.', '_', '-'; it names "
+                 "the output files)", name)
     description = top.string("description", "")
     seed = top.integer("seed", 0, lo=0, hi=2**63 - 1, what="an integer in [0, 2**63 - 1]")
 
