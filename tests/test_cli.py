@@ -61,6 +61,7 @@ def test_value_errors_become_one_line_messages(capsys, tmp_path):
     assert err.startswith("prioqp: error:") and "\n" not in err and "dt" in err
 
 
+@pytest.mark.slow
 def test_hexagon_command_writes_json_and_figures(tmp_path):
     # A coarse run (dt = 0.01) exercises the command end to end in a subprocess.
     res = run_cli("hexagon", "--out", str(tmp_path), "--dt", "0.01", "--record-every", "100",

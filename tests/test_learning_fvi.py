@@ -90,6 +90,7 @@ def test_config_validation():
         FVIConfig(dt=0.0)
 
 
+@pytest.mark.slow
 def test_small_training_run_converges_towards_riccati():
     su = double_integrator_setup()
     cfg = dataclasses.replace(su.fvi, iterations=12, batch_size=256, fit_steps=40)

@@ -42,6 +42,7 @@ def test_closed_form_matches_solve_qp():
         np.testing.assert_allclose(sol.z, u, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_double_integrator_experiment(tmp_path):
     r = run_double_integrator(
         tmp_path,
@@ -68,6 +69,7 @@ def _parser():
     return build_parser()
 
 
+@pytest.mark.slow
 def test_cli_train_writes_a_loadable_checkpoint(tmp_path, capsys):
     args = _parser().parse_args(
         [

@@ -40,10 +40,12 @@ def test_goals_conflict_as_the_paper_requires():
     assert conflicts_with_two_goals()
 
 
+@pytest.mark.slow
 def test_hexagon_phase_outcomes_analytic(analytic_run):
     check_phases(analytic_run)
 
 
+@pytest.mark.slow
 def test_the_scenario_file_reproduces_the_published_phase_outcomes(analytic_run):
     """`prioqp hexagon` runs prioqp_jax/paper/hexagon.toml; its outcomes are the README's
     table (the paper's experiment as it ran before it became a file), to three decimals."""
@@ -54,6 +56,7 @@ def test_the_scenario_file_reproduces_the_published_phase_outcomes(analytic_run)
         np.testing.assert_allclose(phase["goal_distance"], goals, atol=5e-4)
 
 
+@pytest.mark.slow
 def test_hexagon_result_has_the_documented_keys(analytic_run):
     r = analytic_run
     T = len(r["t"])

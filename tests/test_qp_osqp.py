@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from prioqp_jax import QPSolution, QPStatus, solve_qp
 from prioqp_jax.qp import solve_qp_batch
@@ -33,6 +34,7 @@ def test_osqp_method_nonfinite_and_equalities():
     np.testing.assert_allclose(sol.z, [0.5, 0.5], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_solve_qp_batch_matches_vmap():
     rng = np.random.default_rng(2)
     batch = controller_family(rng, 700, 3, 2, repeat=1)

@@ -129,6 +129,7 @@ def test_solve_qp_batch_dense_hessian_and_equalities_match_vmap():
     assert r["disagree"] == 0 and r["agree"] + r["certified"] == r["n"], r
 
 
+@pytest.mark.slow
 def test_solve_qp_batch_gradient_matches_vmap_gradient():
     rng = np.random.default_rng(5)
     batch = controller_family(rng, 24, 2, 3, repeat=0)

@@ -69,6 +69,7 @@ def test_arena_and_unicycle_rows_match_the_hand_formula():
     np.testing.assert_allclose(box.b, np.concatenate([x[:4] - lo, hi - x[:4]]), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_controller_with_hard_rows_solves_the_qp_and_keeps_them():
     safety = safety_constraints(6, radius=0.8, arena=((-2.5, -2.5), (2.5, 2.5)), gamma=1.0)
     config = ControllerConfig(single_integrator_team(6), speed_limit=0.5, rate_limit=0.5,

@@ -267,6 +267,7 @@ def test_a_checkpoint_path_in_the_file_is_relative_to_the_file(tmp_path):
         build(spec)
 
 
+@pytest.mark.slow
 def test_montecarlo_over_a_scenario(tmp_path):
     text = TRIANGLE.replace("positions = [[-1.0, -1.0], [1.0, -1.2], [0.2, 1.3]]",
                             "positions = {random = [[-2.0, -2.0], [2.0, 2.0]], "

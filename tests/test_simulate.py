@@ -74,6 +74,7 @@ def test_scan_matches_a_python_loop_and_records_frames():
     np.testing.assert_allclose(traj.values[0], [t.value(sc.x0) for t in sc.tasks], rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_vmap_over_teams_matches_single_rollouts_and_does_not_recompile():
     scs = [scenario(seed=s, kappa=k) for s, k in [(1, 1.0), (2, 10.0), (3, 100.0)]]
     batch = simulate_batch(stack_scenarios(scs), CONFIG)

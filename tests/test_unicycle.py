@@ -112,6 +112,7 @@ def test_formation_task_on_positions_ignores_headings():
     assert float(t.value(x)) == pytest.approx(float(formation_task(W).value(x[:12])))
 
 
+@pytest.mark.slow
 def test_hexagon_unicycle_phase_outcomes():
     from test_paper_hexagon import check_phases
 
