@@ -314,3 +314,28 @@ def test_the_readme_example_file_is_valid_and_runs_as_documented(tmp_path):
     with jax.enable_x64(True):
         scen, config = build(spec)
     assert config.num_steps == 100
+
+
+def test_value_functions_dir_feeds_hexagon_compare_and_montecarlo(tmp_path):
+    """`--value-functions DIR` (what `prioqp train all --out DIR` writes) reaches the tasks
+    of `hexagon`, `compare` (both build `hexagon_problem`) and `montecarlo` (`hexagon_tasks`)."""
+    import shutil
+
+    from prioqp_jax.learning.learned_tasks import pretrained_path
+    from prioqp_jax.paper.hexagon import hexagon_problem, hexagon_tasks
+    from prioqp_jax.paper.montecarlo import MonteCarloSettings
+
+    for name in ("formation", "go-to-goal"):
+        shutil.copy(pretrained_path(name), tmp_path / f"{name}.msgpack")
+    with jax.enable_x64(True):
+        shipped = hexagon_tasks(value_functions="learned")
+        mine = hexagon_tasks(value_functions=str(tmp_path))
+        scen, _ = hexagon_problem(HexagonSettings(value_functions=str(tmp_path), dt=0.1))
+        MonteCarloSettings(teams=2, value_functions=str(tmp_path))  # accepted
+    for a, b in ((shipped, mine), (shipped, scen.tasks)):
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b),
+                        strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    (tmp_path / "formation.msgpack").unlink()
+    with pytest.raises(ScenarioError, match="no formation.msgpack"), jax.enable_x64(True):
+        hexagon_tasks(value_functions=str(tmp_path))
