@@ -98,7 +98,9 @@ def run(args) -> int:
         errs = ", ".join(f"{k} {v:.3f}" for k, v in ph["task_errors"].items())
         print(f"  end of phase {ph['phase']} (t={ph['t']:g} s): task errors {errs}")
     if result["min_pair_distance"] is not None:
-        print(f"closest pair of robots: {result['min_pair_distance']:.4f}")
+        print(f"closest pair of robots: {result['min_pair_distance']:.4f}"
+              + (f" (axle centres: {result['min_center_distance']:.4f})"
+                 if "min_center_distance" in result else ""))
     print("wrote " + ", ".join(str(p) for p in outs.targets))
     return 0
 
