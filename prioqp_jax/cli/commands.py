@@ -58,10 +58,19 @@ def hexagon(args) -> int:
     return 0
 
 
-def run(args) -> int:
-    """`prioqp run`: see `prioqp run --help`."""
+def _with_value_functions(spec, choice):
+    """(spec, checkpoint directory) for `--value-functions`: "learned" or "analytic" sets
+    every task's value function; a directory serves the tasks the file marks learned."""
     from dataclasses import replace
 
+    if choice in ("learned", "analytic"):
+        return spec.with_changes(tasks=tuple(replace(t, value_function=choice)
+                                             for t in spec.tasks)), None
+    return spec, choice
+
+
+def run(args) -> int:
+    """`prioqp run`: see `prioqp run --help`."""
     import numpy as np
 
     from prioqp_jax.limits import check_memory
@@ -69,12 +78,7 @@ def run(args) -> int:
     from prioqp_jax.scenario.run import memory_bytes
 
     spec = load_scenario(args.scenario)
-    checkpoints = None
-    if args.value_functions in ("learned", "analytic"):
-        spec = spec.with_changes(tasks=tuple(replace(t, value_function=args.value_functions)
-                                             for t in spec.tasks))
-    elif args.value_functions is not None:
-        checkpoints = args.value_functions
+    spec, checkpoints = _with_value_functions(spec, args.value_functions)
     check_memory(memory_bytes(spec), f"{args.scenario}: its dt and record_every")
     out = check_output_dir(args.out)
     seed = spec.seed if args.seed is None else args.seed
@@ -140,8 +144,6 @@ def compare(args) -> int:
 
 def _scenario_montecarlo(args, writer: bool) -> int:
     """`prioqp montecarlo --scenario FILE`: the study over teams drawn from a file."""
-    from dataclasses import replace
-
     import jax
 
     from prioqp_jax.limits import check_memory
@@ -158,12 +160,7 @@ def _scenario_montecarlo(args, writer: bool) -> int:
         if value is not None:
             raise ValueError(f"{opt} does not go with --scenario (the file sets it)")
     spec = load_scenario(args.scenario)
-    checkpoints = None
-    if args.value_functions in ("learned", "analytic"):
-        spec = spec.with_changes(tasks=tuple(replace(t, value_function=args.value_functions)
-                                             for t in spec.tasks))
-    elif args.value_functions is not None:
-        checkpoints = args.value_functions
+    spec, checkpoints = _with_value_functions(spec, args.value_functions)
     check_memory(scenario_memory_bytes(spec, args.teams, args.chunk, jax.device_count()),
                  f"--teams {args.teams} with --chunk {args.chunk}")
     build(spec, draw_team(spec), checkpoints)  # every task and network checked first

@@ -88,6 +88,35 @@ def _add_run(subparsers) -> None:
     p.set_defaults(func=commands.run)
 
 
+def _add_hexagon_options(p) -> None:
+    """The hexagon experiment's options (`hexagon` and `compare` run the same settings)."""
+    p.add_argument("--out", required=True, type=_output_dir,
+                   help="output directory (created if missing)")
+    p.add_argument("--value-functions", type=_value_functions, default=None,
+                   metavar="{learned,analytic,DIR}",
+                   help="task value functions: the shipped learned networks, the "
+                        "analytic E(x), ||x_j - g||^2, or a directory of networks written "
+                        "by `prioqp train` (default: learned when shipped)")
+    p.add_argument("--l", type=_slack_ratio, default=1e-3,
+                   help="priority slack ratio l in [1e-6, 0.5] (default 1e-3)")
+    p.add_argument("--kappa", type=_slack_weight, default=10.0,
+                   help="slack weight kappa in [1e-2, 1e4] (default 10)")
+    p.add_argument("--dt", type=_positive_float, default=1e-3,
+                   help="integration step in s, at most 0.1; must divide 15, 30 and 45 s "
+                        "(default 1e-3)")
+    p.add_argument("--speed-limit", type=_speed_bound, default=0.5,
+                   help="per-component robot speed bound in [1e-3, 1e3] (default 0.5)")
+    p.add_argument("--record-every", type=_positive_int, default=50,
+                   help="steps between recorded frames; must divide 45 s / dt (default 50)")
+    p.add_argument("--safety-radius", type=_positive_float, default=None, metavar="R",
+                   help="keep every pair of robots at least R apart with control barrier "
+                        "function rows kept in the QP above every task (default: off)")
+    p.add_argument("--robot", choices=("single-integrator", "unicycle"),
+                   default="single-integrator",
+                   help="robot model: the paper's single integrators, or differential-drive "
+                        "unicycles through virtual points (default single-integrator)")
+
+
 def _add_hexagon(subparsers) -> None:
     hx = subparsers.add_parser(
         "hexagon",
@@ -99,37 +128,12 @@ def _add_hexagon(subparsers) -> None:
             "DIR/hexagon.json, DIR/hexagon_snapshots.png and DIR/hexagon_values.png."
         ),
     )
-    hx.add_argument("--out", required=True, type=_output_dir,
-                    help="output directory (created if missing)")
-    hx.add_argument("--value-functions", type=_value_functions, default=None,
-                    metavar="{learned,analytic,DIR}",
-                    help="task value functions: the shipped learned networks, the "
-                         "analytic E(x), ||x_j - g||^2, or a directory of networks written "
-                         "by `prioqp train` (default: learned when shipped)")
-    hx.add_argument("--l", type=_slack_ratio, default=1e-3,
-                    help="priority slack ratio l in [1e-6, 0.5] (default 1e-3)")
-    hx.add_argument("--kappa", type=_slack_weight, default=10.0,
-                    help="slack weight kappa in [1e-2, 1e4] (default 10)")
-    hx.add_argument("--dt", type=_positive_float, default=1e-3,
-                    help="integration step in s, at most 0.1; must divide 15, 30 and 45 s "
-                         "(default 1e-3)")
-    hx.add_argument("--speed-limit", type=_speed_bound, default=0.5,
-                    help="per-component robot speed bound in [1e-3, 1e3] (default 0.5)")
-    hx.add_argument("--record-every", type=_positive_int, default=50,
-                    help="steps between recorded frames; must divide 45 s / dt (default 50)")
-    hx.add_argument("--safety-radius", type=_positive_float, default=None, metavar="R",
-                    help="keep every pair of robots at least R apart with control barrier "
-                         "function rows kept in the QP above every task (default: off)")
-    hx.add_argument("--robot", choices=("single-integrator", "unicycle"),
-                    default="single-integrator",
-                    help="robot model: the paper's single integrators, or differential-drive "
-                         "unicycles through virtual points (default single-integrator)")
+    _add_hexagon_options(hx)
     _add_animation_options(hx)
     hx.set_defaults(func=commands.hexagon)
 
 
 def _add_compare(subparsers) -> None:
-
     p = subparsers.add_parser(
         "compare",
         help="the hexagon experiment under the K-matrix, lexicographic and weighted schemes",
@@ -140,26 +144,7 @@ def _add_compare(subparsers) -> None:
             "time to converge, QP time per step) and DIR/compare.png."
         ),
     )
-    p.add_argument("--out", required=True, type=_output_dir,
-                   help="output directory (created if missing)")
-    p.add_argument("--value-functions", type=_value_functions, default=None,
-                   metavar="{learned,analytic,DIR}",
-                   help="task value functions, or a directory of networks written by "
-                        "`prioqp train` (default: learned when shipped)")
-    p.add_argument("--l", type=_slack_ratio, default=1e-3,
-                   help="slack ratio l in [1e-6, 0.5] (default 1e-3)")
-    p.add_argument("--kappa", type=_slack_weight, default=10.0,
-                   help="slack weight in [1e-2, 1e4] (default 10)")
-    p.add_argument("--dt", type=_positive_float, default=1e-3,
-                   help="step in s, at most 0.1; must divide 15, 30 and 45 s (default 1e-3)")
-    p.add_argument("--speed-limit", type=_speed_bound, default=0.5,
-                   help="per-component speed bound in [1e-3, 1e3] (default 0.5)")
-    p.add_argument("--record-every", type=_positive_int, default=50,
-                   help="steps between recorded frames (default 50)")
-    p.add_argument("--safety-radius", type=_positive_float, default=None, metavar="R",
-                   help="pairwise CBF safety radius (default: off)")
-    p.add_argument("--robot", choices=("single-integrator", "unicycle"),
-                   default="single-integrator", help="robot model (default single-integrator)")
+    _add_hexagon_options(p)
     p.add_argument("--timing-states", type=_positive_int, default=32,
                    help="states per phase timed for the QP time per step (default 32)")
     p.add_argument("--repeats", type=_repeats, default=3,
