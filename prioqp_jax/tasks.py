@@ -90,6 +90,13 @@ def hexagon_weights(side: float = 1.0) -> np.ndarray:
     )
 
 
+def hexagon_positions(side: float = 1.0) -> np.ndarray:
+    """(6, 2) robots 1..6 on a regular hexagon of side `side`, in the order of
+    `hexagon_weights` (a realisation of its W, centred at the origin)."""
+    ang = np.pi / 3 * np.arange(6)
+    return side * np.stack([np.cos(ang), np.sin(ang)], -1)
+
+
 def formation_energy(x: Array, W: Array, robot_dim: int = 2) -> Array:
     """E(x) = sum_i sum_{j: W_ij > 0} (||x_i - x_j||^2 - W_ij^2)^2.
 

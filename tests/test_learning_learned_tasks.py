@@ -13,9 +13,9 @@ from prioqp_jax.learning.learned_tasks import (
     learned_go_to_goal_task,
     load_pretrained,
 )
-from prioqp_jax.paper.learning_problems import go_to_goal_exact_value, hexagon_shape
+from prioqp_jax.paper.learning_problems import go_to_goal_exact_value
 from prioqp_jax.paper.training import evaluate_double_integrator
-from prioqp_jax.tasks import Task, hexagon_weights
+from prioqp_jax.tasks import Task, hexagon_positions, hexagon_weights
 
 
 def test_double_integrator_meets_the_bar():
@@ -64,7 +64,7 @@ def test_moving_the_goal_does_not_recompile():
 
 def test_formation_task_is_a_clf_candidate():
     task = learned_formation_task(hexagon_weights())
-    H = hexagon_shape()
+    H = hexagon_positions()
     for th, flip, shift in [(0.0, 1, (0, 0)), (1.1, -1, (2.5, -3.0))]:
         R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
         X = jnp.asarray(((H * np.array([1, flip])) @ R.T + np.array(shift)).reshape(-1))

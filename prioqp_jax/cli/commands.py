@@ -142,17 +142,12 @@ def compare(args) -> int:
     return 0
 
 
-def _scenario_montecarlo(args, writer: bool) -> int:
-    """`prioqp montecarlo --scenario FILE`: the study over teams drawn from a file."""
+def _scenario_studies(args) -> list:
+    """`--scenario FILE`: [(file name, study(progress) -> result)], checked first."""
     import jax
 
     from prioqp_jax.limits import check_memory
-    from prioqp_jax.paper.montecarlo import (
-        histogram_figure,
-        run_scenario_montecarlo,
-        scenario_memory_bytes,
-        summary_lines,
-    )
+    from prioqp_jax.paper.montecarlo import run_scenario_montecarlo, scenario_memory_bytes
     from prioqp_jax.scenario import build, draw_team, load_scenario
 
     for opt, value in (("--mode", args.mode), ("--dt", args.dt), ("--steps", args.steps),
@@ -170,46 +165,18 @@ def _scenario_montecarlo(args, writer: bool) -> int:
                                        tolerance=args.tolerance, value_functions=checkpoints,
                                        progress=progress)
 
-    if not writer:
-        study(False)
-        return 0
-    out = check_output_dir(args.out)
-    result = study(not args.no_progress)
-    name = f"{spec.name}_montecarlo.json"
-    with output_set() as outs:
-        outs.write_json(out / name, result)
-        histogram_figure(result, outs.path(out / name.replace(".json", "_hist.png")))
-    for line in summary_lines(result):
-        print(line, flush=True)
-    print("wrote " + ", ".join(str(p) for p in outs.targets))
-    return 0
+    return [(f"{spec.name}_montecarlo.json", study)]
 
 
-def montecarlo(args) -> int:
-    """`prioqp montecarlo`: see `prioqp montecarlo --help`."""
+def _hexagon_studies(args) -> list:
+    """The hexagon study, one per `--mode`: [(file name, study(progress) -> result)],
+    every mode's settings checked before anything runs."""
     import jax
 
     from prioqp_jax.limits import check_memory
-    from prioqp_jax.paper.montecarlo import (
-        MODES,
-        MonteCarloSettings,
-        histogram_figure,
-        run_montecarlo,
-        summary_lines,
-    )
+    from prioqp_jax.paper.montecarlo import MODES, MonteCarloSettings, run_montecarlo
 
-    multi = args.coordinator is not None
-    if multi != (args.num_processes is not None) or multi != (args.process_id is not None):
-        raise ValueError("--coordinator, --num-processes and --process-id go together")
-    if multi:  # before anything touches a device
-        from prioqp_jax.distributed import initialize
-
-        initialize(args.coordinator, args.num_processes, args.process_id)
-    writer = not multi or args.process_id == 0
-    if args.scenario is not None:
-        return _scenario_montecarlo(args, writer)
     modes = MODES if args.mode == "both" else (args.mode or MODES[0],)
-    # one settings object per mode, all validated before anything runs
     given = {"dt": args.dt, "num_steps": args.steps, "dtype": args.dtype}
     runs = [MonteCarloSettings(
         teams=args.teams, mode=mode, value_functions=args.value_functions or "learned",
@@ -218,16 +185,30 @@ def montecarlo(args) -> int:
     ) for mode in modes]
     check_memory(runs[0].memory_bytes(jax.device_count()),
                  f"--teams {args.teams} with --chunk {args.chunk}")
-    if not writer:  # another process of a multi-process run: compute, process 0 writes
-        for s in runs:
-            run_montecarlo(s, progress=False)
+    return [("montecarlo.json" if s.mode == "realizable" else "montecarlo_unrealizable.json",
+             lambda progress, s=s: run_montecarlo(s, progress=progress)) for s in runs]
+
+
+def montecarlo(args) -> int:
+    """`prioqp montecarlo`: see `prioqp montecarlo --help`."""
+    from prioqp_jax.paper.montecarlo import histogram_figure, summary_lines
+
+    multi = args.coordinator is not None
+    if multi != (args.num_processes is not None) or multi != (args.process_id is not None):
+        raise ValueError("--coordinator, --num-processes and --process-id go together")
+    if multi:  # before anything touches a device
+        from prioqp_jax.distributed import initialize
+
+        initialize(args.coordinator, args.num_processes, args.process_id)
+    studies = _scenario_studies(args) if args.scenario is not None else _hexagon_studies(args)
+    if multi and args.process_id != 0:  # another process: compute, process 0 writes
+        for _, study in studies:
+            study(False)
         return 0
     out = check_output_dir(args.out)
     with output_set() as outs:  # with --mode both: both studies' files, or none
-        for s in runs:
-            result = run_montecarlo(s, progress=not args.no_progress)
-            name = ("montecarlo.json" if s.mode == "realizable"
-                    else "montecarlo_unrealizable.json")
+        for name, study in studies:
+            result = study(not args.no_progress)
             outs.write_json(out / name, result)
             histogram_figure(result, outs.path(out / name.replace(".json", "_hist.png")))
             for line in summary_lines(result):

@@ -153,7 +153,6 @@ def _add_compare(subparsers) -> None:
 
 
 def _add_montecarlo(subparsers) -> None:
-
     p = subparsers.add_parser(
         "montecarlo",
         help="Monte-Carlo study of Proposition 1 over N random teams",

@@ -49,20 +49,19 @@ from prioqp_jax.paper.hexagon import (
     TASK_NAMES,
     HexagonSettings,
     hexagon_problem,
+    hexagon_task_errors,
 )
 from prioqp_jax.priority import priority_matrix
 from prioqp_jax.safety import min_pair_distance
 from prioqp_jax.scenario.run import frame_index
 from prioqp_jax.simulate import SimConfig, simulate
-from prioqp_jax.tasks import hexagon_weights, worst_edge_error
 
 
 def task_errors(x: np.ndarray, goals=HEXAGON_GOALS) -> np.ndarray:
-    """(T, 4) errors [worst edge error, goal distances of robots 1..3] from states (T, n)."""
-    p = np.asarray(x)[:, : 2 * NUM_ROBOTS].reshape(len(x), NUM_ROBOTS, 2)
-    edge = worst_edge_error(p, hexagon_weights())
-    goal = np.linalg.norm(p[:, :3] - np.asarray(goals)[None], axis=-1)
-    return np.concatenate([edge[:, None], goal], axis=1)
+    """(T, 4) errors [worst edge error, goal distances of robots 1..3] from states (T, n)
+    (`prioqp_jax.paper.hexagon.hexagon_task_errors`)."""
+    return hexagon_task_errors(np.asarray(x)[:, : 2 * NUM_ROBOTS].reshape(len(x), -1, 2),
+                               goals)
 
 
 def convergence_time(t: np.ndarray, err: np.ndarray, t0: float, t1: float, tol: float):

@@ -24,7 +24,6 @@ the tasks, the phase outcomes and the recorded `positions` are those of the virt
 
 from __future__ import annotations
 
-import math
 import operator
 from dataclasses import dataclass, replace
 from importlib import resources
@@ -39,6 +38,7 @@ from prioqp_jax.priority import make_schedule
 from prioqp_jax.safety import min_pair_distance
 from prioqp_jax.scenario import TeamValues, build, load_scenario, run_scenario
 from prioqp_jax.scenario.build import build_tasks
+from prioqp_jax.scenario.run import rollout_record_every, task_errors
 from prioqp_jax.scenario.spec import ScenarioSpec
 from prioqp_jax.simulate import Scenario, SimConfig
 from prioqp_jax.tasks import formation_task, go_to_goal_task, hexagon_weights
@@ -178,22 +178,17 @@ class HexagonSettings:
         return round(HEXAGON_DURATION / self.dt)
 
     @property
-    def phase_end_steps(self) -> tuple[int, ...]:
-        """The step index at which each phase ends (its state is the phase's outcome)."""
-        return tuple(round(t / self.dt) for t in PHASE_ENDS)
-
-    @property
     def switch_record_every(self) -> int:
         """The largest divisor of `record_every` that divides every phase end step, so
         that the state at each switch step is a frame (`record_every` itself whenever it
-        already divides them)."""
-        return math.gcd(self.record_every, *self.phase_end_steps)
+        already divides them): `ScenarioSpec.switch_record_every`."""
+        return self.spec().switch_record_every
 
     @property
     def rollout_record_every(self) -> int:
         """Steps between the frames `run_hexagon`'s rollout keeps: `switch_record_every`,
-        or 1 with a safety radius (the distance check sees every step)."""
-        return 1 if self.safety_radius is not None else self.switch_record_every
+        or 1 with a safety radius (`prioqp_jax.scenario.run.rollout_record_every`)."""
+        return rollout_record_every(self.spec())
 
     def memory_bytes(self) -> int:
         """Estimated peak memory of `run_hexagon` (bytes), from the frame counts alone.
@@ -206,10 +201,6 @@ class HexagonSettings:
         rollout = self.num_steps // self.rollout_record_every + 1
         kept = self.num_steps // self.record_every + 1
         return BASE_BYTES + 1024 * rollout + 6144 * kept
-
-    @property
-    def turn_rate_limit(self) -> float:
-        return self.speed_limit / self.ell if self.omega_max is None else float(self.omega_max)
 
     @property
     def checkpoint_dir(self) -> Path | None:
@@ -245,6 +236,14 @@ def hexagon_values(settings: HexagonSettings, x0=HEXAGON_X0, goals=HEXAGON_GOALS
         l=float(settings.l),
         stacks=tuple(levels for _, levels in HEXAGON_STACKS),
     )
+
+
+def hexagon_task_errors(positions, goals=HEXAGON_GOALS) -> np.ndarray:
+    """(..., 4) errors [T1 worst edge error, T2-T4 goal distances] for positions
+    (..., 6, 2) and goals (3, 2) or (..., 3, 2) (`prioqp_jax.scenario.run.task_errors`)."""
+    goals = np.asarray(goals, float)
+    padded = np.concatenate([np.full(goals.shape[:-2] + (1, 2), np.nan), goals], axis=-2)
+    return task_errors(HEXAGON_SPEC, positions, padded)
 
 
 def hexagon_tasks(goals=HEXAGON_GOALS, value_functions: str = "analytic") -> tuple:

@@ -45,7 +45,7 @@ from prioqp_jax.learning.networks import (
     ValueNetwork,
     edges_of,
 )
-from prioqp_jax.tasks import formation_energy, hexagon_weights
+from prioqp_jax.tasks import formation_energy, hexagon_positions, hexagon_weights
 
 Array = jnp.ndarray
 
@@ -163,12 +163,6 @@ class FormationSampler:
         near = near + sig * jax.random.normal(k5, near.shape)
         far = jax.random.uniform(k6, (num - half, n_rob, 2), minval=-self.box, maxval=self.box)
         return jnp.concatenate([near, far], 0).reshape(num, -1)
-
-
-def hexagon_shape(side: float = 1.0) -> np.ndarray:
-    """(6, 2) regular hexagon consistent with `tasks.hexagon_weights` (robots in order)."""
-    ang = np.pi / 3 * np.arange(6)
-    return side * np.stack([np.cos(ang), np.sin(ang)], -1)
 
 
 # --------------------------------------------------------------------------- problems
@@ -300,7 +294,7 @@ def formation_setup(
                          f"{W.shape}")
     if shape is None:
         paper = W.shape == (6, 6) and np.allclose(W, hexagon_weights())
-        shape = hexagon_shape() if paper else formation_realization(W)
+        shape = hexagon_positions() if paper else formation_realization(W)
     shape = np.nan_to_num(np.asarray(shape, float), nan=0.0)
     Wt = tuple(map(tuple, W.tolist()))
     sys = single_integrator_team(n_rob)

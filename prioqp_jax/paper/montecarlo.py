@@ -41,10 +41,16 @@ import numpy as np
 from prioqp_jax.controller import ControllerConfig
 from prioqp_jax.dynamics import single_integrator_team
 from prioqp_jax.limits import BASE_BYTES, MAX_STEPS, check_memory, check_seed
-from prioqp_jax.paper.hexagon import NUM_ROBOTS, check_value_functions, hexagon_tasks
+from prioqp_jax.paper.hexagon import (
+    NUM_ROBOTS,
+    check_value_functions,
+    hexagon_task_errors,
+    hexagon_tasks,
+)
 from prioqp_jax.priority import PrioritySchedule, priority_selectors
+from prioqp_jax.scenario.build import cast_floats, with_batched_goals
 from prioqp_jax.simulate import Scenario, SimConfig, map_leaves
-from prioqp_jax.tasks import hexagon_weights, worst_edge_error
+from prioqp_jax.tasks import hexagon_positions
 
 NUM_TASKS = 4
 MODES = ("realizable", "unrealizable")
@@ -84,12 +90,6 @@ def stack_tables(stacks, num_tasks: int = NUM_TASKS):
         return np.concatenate([a, np.zeros((R - a.shape[0], num_tasks))], axis=0)
 
     return (np.stack([pad(u) for u, _ in sels]), np.stack([pad(w) for _, w in sels]))
-
-
-def hexagon_vertices(side: float = 1.0) -> np.ndarray:
-    """(6, 2) robots 1..6 on a regular hexagon of side `side`, in order (the W's layout)."""
-    ang = np.arange(NUM_ROBOTS) * np.pi / 3
-    return side * np.stack([np.cos(ang), np.sin(ang)], axis=-1)
 
 
 @dataclass(frozen=True)
@@ -223,7 +223,7 @@ def draw_teams(settings: MonteCarloSettings, key: jax.Array) -> TeamDraw:
         flip = jnp.where(jax.random.bernoulli(k_f, 0.5, (N,)), -1.0, 1.0)
         rot = jnp.stack([jnp.stack([jnp.cos(th), -jnp.sin(th) * flip], -1),
                          jnp.stack([jnp.sin(th), jnp.cos(th) * flip], -1)], -2)
-        verts = jnp.asarray(hexagon_vertices()[:3], f64)
+        verts = jnp.asarray(hexagon_positions()[:3], f64)
         goals = centre + jnp.einsum("nij,vj->nvi", rot, verts)
     else:
         goals = jax.random.uniform(k_g, (N, 3, 2), f64, -b, b)
@@ -252,20 +252,10 @@ def build_shared_scenarios(draw: TeamDraw, settings: MonteCarloSettings,
     """
     dtype = jnp.dtype(settings.dtype)
     upper, lower = stack_tables(ordered_partitions())
-    template = hexagon_tasks(draw["goals"][0], settings.value_functions)
+    template = cast_floats(hexagon_tasks(draw["goals"][0], settings.value_functions), dtype)
     B = len(idx)
-
-    def cast(a):
-        a = jnp.asarray(a)
-        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
-
-    tasks = jax.tree_util.tree_map(cast, template)
-    task_axes = jax.tree_util.tree_map(lambda _: None, tasks)
     goals = jnp.asarray(draw["goals"][idx], dtype)
-    tasks = (tasks[0],) + tuple(
-        t.replace(params={**t.params, "goal": goals[:, j]}) for j, t in enumerate(tasks[1:]))
-    task_axes = (task_axes[0],) + tuple(
-        t.replace(params={**t.params, "goal": 0}) for t in task_axes[1:])
+    tasks, task_axes = with_batched_goals(template, {1 + j: goals[:, j] for j in range(3)})
     s = draw["stack"][idx]
     schedule = PrioritySchedule(
         start_times=jnp.zeros((B, 1), dtype),
@@ -289,14 +279,6 @@ def build_scenarios(draw: TeamDraw, settings: MonteCarloSettings, idx: np.ndarra
     B = len(idx)
     return map_leaves(scen, in_axes, lambda a: a,
                       lambda a: jnp.broadcast_to(a, (B,) + jnp.shape(a)))
-
-
-def _task_errors(x: np.ndarray, goals: np.ndarray) -> np.ndarray:
-    """(N, 4) interpretable errors: worst edge error (T1) and goal distances (T2-T4)."""
-    p = x.reshape(-1, NUM_ROBOTS, 2)
-    edge = worst_edge_error(p, hexagon_weights())
-    dist = np.linalg.norm(p[:, :3] - goals, axis=-1)
-    return np.concatenate([edge[:, None], dist], axis=1)
 
 
 #: A team whose fastest input component at T exceeds this (units/s) is still moving.
@@ -486,7 +468,7 @@ def run_montecarlo(settings: MonteCarloSettings, key: jax.Array | None = None,
     s = draw["stack"]
     K = draw["l"][:, None, None] * lower[s] - upper[s]
     stacks = ordered_partitions()
-    errors = _task_errors(runs["xT"], draw["goals"])
+    errors = hexagon_task_errors(runs["xT"].reshape(N, NUM_ROBOTS, 2), draw["goals"])
     top = np.array([errors[n, list(stacks[s[n]][0])].max() for n in range(N)])
     return {
         "settings": {**asdict(settings), "num_devices": mesh.size,
@@ -557,7 +539,7 @@ def run_scenario_montecarlo(spec, teams: int, seed: int = 0, chunk: int = 500,
         upper, lower = priority_selectors(v.stacks[-1], M)
         K[n, : len(upper)] = v.l * lower - upper
     pos = runs["xT"][:, : 2 * spec.robots.count].reshape(N, -1, 2)
-    errors = np.stack([task_errors(spec, pos[n], values[n].goals) for n in range(N)])
+    errors = task_errors(spec, pos, np.stack([v.goals for v in values]))
     top = np.array([errors[n, list(values[n].stacks[-1][0])].max() for n in range(N)])
     names = spec.task_names
     return {

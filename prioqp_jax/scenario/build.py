@@ -163,9 +163,8 @@ def build_controller(spec: ScenarioSpec) -> ControllerConfig:
     if unicycle:
         if radius is not None:
             radius = radius + 2 * r.ell
-        turn = r.speed_limit / r.ell if r.omega_max is None else r.omega_max
         # |v| <= speed_limit, |omega| <= omega_max; the input's second block is ell omega
-        bounds = (r.speed_limit,) * r.count + (r.ell * turn,) * r.count
+        bounds = (r.speed_limit,) * r.count + (r.ell * r.turn_rate_limit,) * r.count
     safety = None
     if radius is not None or bounds is not None:
         safety = safety_constraints(r.count, radius=radius, gamma=c.safety_gamma,
@@ -204,6 +203,47 @@ def task_masks(spec: ScenarioSpec, stacks) -> np.ndarray:
     return masks
 
 
+def cast_floats(tree, dtype):
+    """`tree` with its floating leaves (goals, W, network weights) in `dtype`."""
+    def cast(a):
+        a = jnp.asarray(a)
+        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
+
+    return jax.tree_util.tree_map(cast, tree)
+
+
+def team_schedule(spec: ScenarioSpec, values: TeamValues, dtype):
+    """One team's `PrioritySchedule`: its stacks at the file's times, padded to
+    `num_rows(spec)`, with the tasks in no level switched off."""
+    return make_schedule([(p.t, lv) for p, lv in zip(spec.schedule, values.stacks,
+                                                      strict=True)],
+                         len(spec.tasks), values.l, num_rows=num_rows(spec),
+                         task_masks=task_masks(spec, values.stacks), dtype=dtype)
+
+
+def with_batched_goals(tasks: tuple, goals: dict) -> tuple[tuple, tuple]:
+    """Template tasks with their goals replaced by batches, everything else shared.
+
+    Args:
+        tasks: the M tasks of one team.
+        goals: {task index: (B, 2) goals} for the go-to-goal tasks.
+
+    Returns:
+        ``(tasks, in_axes)``: the tasks with ``params["goal"]`` of those tasks batched, and
+        the vmap in_axes of the tasks (0 for those goals, None for every other leaf: the
+        networks and formation graphs stay one copy for the whole batch).
+    """
+    out, axes = [], []
+    for k, t in enumerate(tasks):
+        ax = jax.tree_util.tree_map(lambda _: None, t)
+        if k in goals:
+            t = t.replace(params={**t.params, "goal": goals[k]})
+            ax = ax.replace(params={**ax.params, "goal": 0})
+        out.append(t)
+        axes.append(ax)
+    return tuple(out), tuple(axes)
+
+
 def build(spec: ScenarioSpec, values: TeamValues | None = None, value_functions=None,
           record_every: int | None = None) -> tuple[Scenario, SimConfig]:
     """One team as a (Scenario, SimConfig) pair ready for `simulate`.
@@ -216,19 +256,10 @@ def build(spec: ScenarioSpec, values: TeamValues | None = None, value_functions=
     """
     dtype = dtype_of(spec)
     values = draw_team(spec) if values is None else values
-    tasks = build_tasks(spec, values, value_functions)
-
-    def cast(a):
-        a = jnp.asarray(a)
-        return a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a
-
-    tasks = jax.tree_util.tree_map(cast, tasks)
-    schedule = make_schedule([(p.t, lv) for p, lv in zip(spec.schedule, values.stacks,
-                                                          strict=True)],
-                             len(spec.tasks), values.l, num_rows=num_rows(spec),
-                             task_masks=task_masks(spec, values.stacks), dtype=dtype)
+    tasks = cast_floats(build_tasks(spec, values, value_functions), dtype)
     scenario = Scenario(x0=jnp.asarray(values.state(spec), dtype), tasks=tasks,
-                        schedule=schedule, kappa=jnp.asarray(values.kappa, dtype))
+                        schedule=team_schedule(spec, values, dtype),
+                        kappa=jnp.asarray(values.kappa, dtype))
     return scenario, sim_config(spec, record_every)
 
 
@@ -252,29 +283,15 @@ def build_batch(spec: ScenarioSpec, values, value_functions=None,
     """
     values = list(values)
     dtype = dtype_of(spec)
-    template = build_tasks(spec, values[0], value_functions)
-    template = jax.tree_util.tree_map(
-        lambda a: a.astype(dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating)
-        else a, template)
-    tasks, task_axes = [], []
-    for k, t in enumerate(template):
-        axes = jax.tree_util.tree_map(lambda _: None, t)
-        if spec.tasks[k].type == "go-to-goal":
-            goals = jnp.asarray(np.stack([v.goals[k] for v in values]), dtype)
-            t = t.replace(params={**t.params, "goal": goals})
-            axes = axes.replace(params={**axes.params, "goal": 0})
-        tasks.append(t)
-        task_axes.append(axes)
-    R = num_rows(spec)
-    schedules = [make_schedule([(p.t, lv) for p, lv in zip(spec.schedule, v.stacks,
-                                                            strict=True)],
-                               len(spec.tasks), v.l, num_rows=R,
-                               task_masks=task_masks(spec, v.stacks), dtype=dtype)
-                 for v in values]
+    template = cast_floats(build_tasks(spec, values[0], value_functions), dtype)
+    tasks, task_axes = with_batched_goals(template, {
+        k: jnp.asarray(np.stack([v.goals[k] for v in values]), dtype)
+        for k, t in enumerate(spec.tasks) if t.type == "go-to-goal"})
+    schedules = [team_schedule(spec, v, dtype) for v in values]
     schedule = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *schedules)
     scenarios = Scenario(x0=jnp.asarray(np.stack([v.state(spec) for v in values]), dtype),
-                         tasks=tuple(tasks), schedule=schedule,
+                         tasks=tasks, schedule=schedule,
                          kappa=jnp.asarray([v.kappa for v in values], dtype))
-    in_axes = Scenario(x0=0, tasks=tuple(task_axes),
+    in_axes = Scenario(x0=0, tasks=task_axes,
                        schedule=jax.tree_util.tree_map(lambda _: 0, schedule), kappa=0)
     return scenarios, in_axes, sim_config(spec, record_every)

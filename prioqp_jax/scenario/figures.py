@@ -35,7 +35,7 @@ def _edges(result: dict) -> list[tuple[int, int]]:
     return [(i, j) for i in range(len(W)) for j in range(i + 1, len(W)) if W[i, j] > 0]
 
 
-def _stack_label(result: dict, stack: dict) -> str:
+def _stack_label(stack: dict) -> str:
     names = stack.get("names") or [[f"T{i + 1}" for i in lv] for lv in stack["levels"]]
     return " > ".join(",".join(lv) for lv in names)
 
@@ -110,7 +110,7 @@ def value_curves(result: dict, path: str | Path):
     if stacks:
         bounds = [st["start"] for st in stacks] + [float(t[-1])]
         for st, a, b in zip(stacks, bounds, bounds[1:], strict=False):
-            ax.text((a + b) / 2, 1.02, _stack_label(result, st),
+            ax.text((a + b) / 2, 1.02, _stack_label(st),
                     transform=ax.get_xaxis_transform(), ha="center", fontsize=8)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("J_i(x(t))")
@@ -182,7 +182,7 @@ def animate(result: dict, path: str | Path, fps: float = 20, max_frames: int = 2
         stack = ""
         if stacks:
             s = int(np.searchsorted(starts, t[k] + 1e-9, side="right") - 1)
-            stack = "   " + _stack_label(result, stacks[max(s, 0)])
+            stack = "   " + _stack_label(stacks[max(s, 0)])
         title.set_text(f"{result.get('name', '')}  t = {t[k]:.1f} s{stack}")
         return (*edge_lines, *trails, dots, *labels, title)
 

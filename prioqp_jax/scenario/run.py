@@ -42,15 +42,17 @@ def memory_bytes(spec: ScenarioSpec) -> int:
 
 
 def task_errors(spec: ScenarioSpec, positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
-    """(M,) error of every task at one state: a formation's worst edge error
-    | ||p_i - p_j|| - W_ij |, a goal task's distance to its goal."""
-    out = np.empty(len(spec.tasks))
-    for k, t in enumerate(spec.tasks):
-        if t.type == "formation":
-            out[k] = float(worst_edge_error(positions, t.W))
-        else:
-            out[k] = float(np.linalg.norm(positions[t.robot] - goals[k]))
-    return out
+    """(..., M) error of every task: a formation's worst edge error
+    | ||p_i - p_j|| - W_ij |, a goal task's distance to its goal.
+
+    Args:
+        positions: (..., N, 2) robot positions (frames, teams, or one state).
+        goals: (M, 2) or (..., M, 2) goals in task order (rows of other tasks unused).
+    """
+    positions, goals = np.asarray(positions), np.asarray(goals)
+    return np.stack([worst_edge_error(positions, t.W) if t.type == "formation" else
+                     np.linalg.norm(positions[..., t.robot, :] - goals[..., k, :], axis=-1)
+                     for k, t in enumerate(spec.tasks)], axis=-1)
 
 
 def frame_index(t, time_s: float) -> int:
@@ -200,9 +202,7 @@ def run_scenario(spec: ScenarioSpec, values: TeamValues | None = None,
             "safety_gamma": spec.controller.safety_gamma,
             "qp_tol": spec.controller.qp_tol,
             "ell": spec.robots.ell if unicycle else None,
-            "omega_max": (spec.robots.speed_limit / spec.robots.ell
-                          if spec.robots.omega_max is None else spec.robots.omega_max)
-            if unicycle else None,
+            "omega_max": spec.robots.turn_rate_limit if unicycle else None,
             "value_functions": None if value_functions is None else str(value_functions),
             "dtype": str(traj.x.dtype),
         },

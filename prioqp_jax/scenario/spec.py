@@ -51,6 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
+from prioqp_jax.safety import min_pair_distance
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -71,9 +73,6 @@ class ScenarioError(ValueError):
 # --------------------------------------------------------------------------- values
 
 
-def _closest_pair(p: np.ndarray) -> float:
-    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
-    return float(np.min(np.where(np.eye(len(p), dtype=bool), np.inf, d)))
 
 
 @dataclass(frozen=True)
@@ -103,7 +102,7 @@ class PositionDraw:
     def draw(self, rng: np.random.Generator, count: int) -> np.ndarray:
         for _ in range(10_000):
             p = rng.uniform(self.low, self.high, (count, 2))
-            if count < 2 or _closest_pair(p) >= self.min_separation:
+            if count < 2 or float(min_pair_distance(p)) >= self.min_separation:
                 return p
         raise ScenarioError(
             f"robots.positions: no draw of {count} robots {self.min_separation} apart in "
@@ -141,6 +140,12 @@ class RobotsSpec:
     speed_limit: float
     ell: float
     omega_max: float | None
+
+    @property
+    def turn_rate_limit(self) -> float:
+        """Unicycles' turn-rate bound: omega_max, default speed_limit / ell (the virtual
+        point then moves sideways as fast as forwards)."""
+        return self.speed_limit / self.ell if self.omega_max is None else self.omega_max
 
 
 @dataclass(frozen=True)
@@ -372,7 +377,7 @@ def _scalar_or_random(r: _Reader, k: str, default, lo, hi, what) -> float | Unif
 def _formation_W(r: _Reader, n: int):
     """(W (n, n), realisation (n, 2) or None, the edges to draw) from shape/side/robots
     or edges. Named shapes constrain every pair (rigid) but draw their outline."""
-    from prioqp_jax.tasks import hexagon_weights
+    from prioqp_jax.tasks import hexagon_positions, hexagon_weights
 
     if r.has("shape") == r.has("edges"):
         raise ScenarioError(f"{r.origin}: {r.where}: a formation needs exactly one of "
@@ -407,9 +412,7 @@ def _formation_W(r: _Reader, n: int):
         if k != 6:
             raise ScenarioError(f"{r.origin}: key '{r.key('robots')}': the hexagon needs 6 "
                                 f"robots, got {k}")
-        Wk = hexagon_weights(side)
-        ang = np.pi / 3 * np.arange(6)
-        Pk = side * np.stack([np.cos(ang), np.sin(ang)], -1)
+        Wk, Pk = hexagon_weights(side), hexagon_positions(side)
     else:
         if k < 2:
             r.fail("robots", "at least 2 robots for a formation", members)
@@ -599,7 +602,7 @@ def check_spec(spec: ScenarioSpec, origin: str = "scenario") -> ScenarioSpec:
                             f"must be at most 1, got {c.safety_gamma} * {sim.dt}")
     pos = spec.robots.positions
     if c.safety_radius is not None and spec.robots.count > 1:
-        gap = pos.min_separation if isinstance(pos, PositionDraw) else _closest_pair(pos)
+        gap = pos.min_separation if isinstance(pos, PositionDraw) else float(min_pair_distance(pos))
         if c.safety_radius >= gap:
             what = ("robots.positions.min_separation" if isinstance(pos, PositionDraw)
                     else "the closest initial pair")
