@@ -157,7 +157,8 @@ def test_infeasible_problems_are_primal_infeasible_with_a_certificate(dtype):
     assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE, sol
     _check_farkas(G2, h2, sol.y_ineq, lb=lb, ub=np.full(2, np.inf), y_lb=sol.y_lb,
                   y_ub=sol.y_ub)
-    # random infeasible problems, against DAQP
+    # random infeasible problems, against DAQP: every one PRIMAL_INFEASIBLE (float32: every
+    # one infeasible by a margin of at least 1e-2, the others never SOLVED)
     rng = np.random.default_rng(11)
     batch = dense_family(rng, 200, 6, 10, diagonal=True, feasible=False)
     out = _vm(*(jnp.asarray(x, dtype) for x in batch[:4]))
@@ -173,7 +174,24 @@ def test_infeasible_problems_are_primal_infeasible_with_a_certificate(dtype):
         if st[k] == QPStatus.PRIMAL_INFEASIBLE:
             n_det += 1
             _check_farkas(batch.G[k], batch.h[k], out.y_ineq[k])
-    assert n_inf >= 30 and n_det >= 0.9 * n_inf, (n_inf, n_det)
+        else:
+            assert dtype == F32 and _infeasibility_margin(batch.G[k], batch.h[k]) < 1e-2, (
+                k, st[k], _infeasibility_margin(batch.G[k], batch.h[k]))
+    assert n_inf >= 30 and n_det >= n_inf - 2, (n_inf, n_det)
+
+
+def _infeasibility_margin(G, h):
+    """``min_z max_i (G_i z - h_i) / |G_i|`` (a linear program): how far from feasible the
+    rows are, relative to each row's norm."""
+    from scipy.optimize import linprog
+
+    G, h = np.asarray(G, np.float64), np.asarray(h, np.float64)
+    norms = np.linalg.norm(G, axis=1)
+    m, n = G.shape
+    res = linprog(np.r_[np.zeros(n), 1.0], A_ub=np.c_[G / norms[:, None], -np.ones(m)],
+                  b_ub=h / norms, bounds=[(None, None)] * n + [(-1.0, None)])
+    assert res.status == 0, res.message
+    return float(res.fun)
 
 
 def test_a_loose_tol_cannot_make_an_infeasible_point_solved():
@@ -321,12 +339,7 @@ def test_an_inactive_speed_limit_leaves_the_control_unchanged(dtype):
         np.testing.assert_allclose(out.u, free.u, rtol=rtol, atol=rtol * speed, err_msg=str(limit))
 
 
-@pytest.mark.parametrize("dtype", [
-    pytest.param(F32, marks=pytest.mark.xfail(strict=True, reason=(
-        "float32: the regularized multipliers' ray part (violation / eps, eps = 1e-5) is "
-        "not separable from the K rows' large bounded part; the extracted ray has "
-        "|C'r| / -d'r = 1.9e-3 > sqrt(ulp), so the status is INACCURATE"))),
-    F64])
+@pytest.mark.parametrize("dtype", [F32, F64])
 def test_an_arena_smaller_than_the_team_is_primal_infeasible(dtype):
     """Hard arena rows no admissible input can satisfy (robots 2 units outside a 0.2-wide
     arena, speed limit 0.5): PRIMAL_INFEASIBLE with a Farkas certificate, never SOLVED or

@@ -18,7 +18,10 @@ holds by construction.
 Infeasibility: a primal-infeasible problem has an unbounded dual; ``w`` grows along a
 Farkas ray (``C'w = 0``, ``d'w < 0``). :func:`farkas_ray` extracts that ray from any
 multiplier vector that points along it (the loop's, or the regularized fast path's, whose
-size is ~violation / eps) and says whether it proves infeasibility.
+size is ~violation / eps) and says whether it proves infeasibility. When it cannot (in
+float32 the ray part of the multipliers is not separable from a large bounded part),
+:func:`least_violation_ray` computes the ray from the primal side, as the residual of the
+point that violates the rows least.
 
 The result is refined on its face (:func:`polish` through ``H``, and
 :func:`prioqp_jax.qp.face.face_solve` by a QR of the active rows, for huge multipliers).
@@ -48,6 +51,14 @@ POLISH_STEPS = 10
 FARKAS_SIZE = 1e10
 #: Inverse iterations that sharpen a Farkas ray candidate.
 RAY_ITERATIONS = 2
+#: Proximal Gauss-Newton steps of the least-violation problem (:func:`least_violation_ray`).
+VIOLATION_STEPS = 12
+#: Their proximal weight (scaled units, rows of unit norm): small enough that a step is
+#: nearly the Gauss-Newton step, large enough that the stacked least-squares matrix keeps a
+#: condition number near ``1e4`` when the violated rows are dependent.
+VIOLATION_PROXIMAL = 1e-8
+#: Step lengths tried along each Gauss-Newton step; the one with the least violation is taken.
+VIOLATION_STEP_LENGTHS = (1.0, 0.5, 0.25, 0.125, 1 / 16, 1 / 64, 1 / 256)
 
 
 class LoopResult(NamedTuple):
@@ -178,6 +189,61 @@ def farkas_ray(rq: RowQP, w, eps):
     return r, proves
 
 
+def least_violation_ray(rq: RowQP, z0):
+    """A Farkas ray as the residual of the least-violation point, and whether it proves
+    infeasibility. Returns ``(r (K,), proves)`` like :func:`farkas_ray`.
+
+    At a minimizer ``z*`` of ``f(z) = 1/2 |(C z - d)_+|^2`` (on equality rows the whole
+    residual), ``v = (C z* - d)_+`` satisfies ``C'v = 0`` (stationarity) and ``d'v = z*'C'v
+    - |v|^2 = -|v|^2``: on an infeasible problem ``v`` is a Farkas ray. ``f`` is minimized
+    from ``z0 (n,)`` by ``VIOLATION_STEPS`` proximal Gauss-Newton steps on the violated rows
+    ``S``, ``z+ = argmin |C_S z - d_S|^2 + mu |z - z_k|^2``, each solved by a QR of the rows
+    themselves (not through ``H = C C'``, whose rounding is that of the squared condition
+    number) and taken at the best of ``VIOLATION_STEP_LENGTHS``. The best ray over the steps
+    is kept (``f`` may be least only at infinity, along a recession direction of the slack
+    variables, so the iterates need not converge while ``v`` does).
+    """
+    C, d, is_eq = rq.C, rq.d, rq.is_eq
+    n = C.shape[1]
+    dtype = C.dtype
+    root_mu = jnp.sqrt(jnp.asarray(VIOLATION_PROXIMAL, dtype))
+    lengths = jnp.asarray(VIOLATION_STEP_LENGTHS, dtype)
+
+    def violation(z):
+        s = C @ z - d
+        return jnp.where(is_eq, s, jnp.maximum(s, 0.0))
+
+    def ray_score(v):
+        """``(r, |C'r| / -d'r)`` of ``v`` scaled to max 1 (``inf`` where not a ray)."""
+        r = v / jnp.maximum(jnp.max(jnp.abs(v), initial=0.0), jnp.finfo(dtype).tiny)
+        gap = -(d @ r)
+        resid = jnp.sqrt(jnp.sum(jnp.square(C.T @ r)))
+        score = jnp.where(gap > 0, resid / jnp.where(gap > 0, gap, 1.0), jnp.inf)
+        return r, jnp.where(jnp.isfinite(score), score, jnp.inf)
+
+    def step(_, carry):
+        z, best_r, best_score = carry
+        v = violation(z)
+        S = is_eq | (v > 0)
+        A = jnp.concatenate([jnp.where(S[:, None], C, 0.0), root_mu * jnp.eye(n, dtype=dtype)])
+        rhs = jnp.concatenate([jnp.where(S, d, 0.0), root_mu * z])
+        Q, R = jnp.linalg.qr(A)
+        dz = jax.scipy.linalg.solve_triangular(R, Q.T @ rhs) - z
+        f = jax.vmap(lambda t: jnp.sum(jnp.square(violation(z + t * dz))))(lengths)
+        z = z + lengths[jnp.argmin(f)] * dz
+        z = jnp.where(jnp.all(jnp.isfinite(z)), z, carry[0])
+        r, score = ray_score(violation(z))
+        better = score < best_score
+        return z, jnp.where(better, r, best_r), jnp.where(better, score, best_score)
+
+    r0, score0 = ray_score(violation(z0))
+    _, r, _ = lax.fori_loop(0, VIOLATION_STEPS, step, (z0, r0, score0))
+    gap = -(d @ r)
+    resid = jnp.sqrt(jnp.sum(jnp.square(C.T @ r)))
+    proves = _proves_infeasible(gap, resid, jnp.abs(d) @ jnp.abs(r), dtype)
+    return r, proves & jnp.all(jnp.isfinite(r)) & jnp.any(r != 0)
+
+
 def polish(rq: RowQP, w, eps, steps=3):
     """Primal iterative refinement on the final face; returns ``(z~, w, err)``.
 
@@ -236,8 +302,9 @@ class SafeguardResult(NamedTuple):
 
 
 def safeguarded_solve(rq: RowQP, w0, *, eps, tol, max_iter) -> SafeguardResult:
-    """Check ``w0`` for a Farkas ray, run the loop from it, refine the face, and look for a
-    Farkas ray again if it did not converge."""
+    """Check ``w0`` for a Farkas ray, run the loop from it, refine the face, and, if the
+    point is not certified, look for a Farkas ray in the loop's multipliers and then as the
+    residual of the least-violation point."""
     w0 = jnp.where(jnp.isfinite(w0), w0, 0.0)
     r0, inf0 = farkas_ray(rq, w0, eps)
     loop = dual_active_set(rq, w0, rq.is_eq | (w0 > 0), eps=eps, tol=tol, max_iter=max_iter,
@@ -249,6 +316,7 @@ def safeguarded_solve(rq: RowQP, w0, *, eps, tol, max_iter) -> SafeguardResult:
     # violation / eps, and the loop's roundoff-relative tolerance then accepts them.
     certified = converged & (err <= tol)
     r, inf = run_if(~certified & ~inf0, lambda: farkas_ray(rq, loop.w, eps), (r0, inf0))
+    r, inf = run_if(~certified & ~inf, lambda: least_violation_ray(rq, zt), (r, inf))
     infeasible = ~certified & inf
     return SafeguardResult(zt=zt, w=jnp.where(infeasible, r, w), err=err,
                            iterations=loop.iterations, converged=converged,
