@@ -25,7 +25,7 @@ from prioqp_jax.cli.argtypes import speed_bound as _speed_bound
 from prioqp_jax.cli.argtypes import unit_interval as _unit_interval
 from prioqp_jax.cli.argtypes import value_functions as _value_functions
 from prioqp_jax.paper.learning_problems import TASK_NAMES
-from prioqp_jax.paper.montecarlo import DEFAULT_DT, DEFAULT_STEPS, MODES
+from prioqp_jax.paper.montecarlo import DEFAULT_CHUNK, DEFAULT_DT, DEFAULT_STEPS, MODES
 
 
 class OneLineErrorParser(argparse.ArgumentParser):
@@ -184,8 +184,8 @@ def _add_montecarlo(subparsers) -> None:
     p.add_argument("--steps", type=_positive_int, default=None,
                    help=f"number of steps, at most 2**31 - 1 (default {DEFAULT_STEPS}, i.e. "
                         f"{DEFAULT_DT * DEFAULT_STEPS:g} s)")
-    p.add_argument("--chunk", type=_positive_int, default=500,
-                   help="teams per compiled call (default 500)")
+    p.add_argument("--chunk", type=_positive_int, default=DEFAULT_CHUNK,
+                   help=f"teams per compiled call (default {DEFAULT_CHUNK})")
     p.add_argument("--tolerance", type=_unit_interval, default=1e-2,
                    help="relative tolerance on ||KJ(T)||/||KJ(0)|| (default 1e-2)")
     p.add_argument("--qp-tol", type=_qp_tolerance, default=None,

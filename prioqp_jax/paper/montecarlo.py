@@ -63,6 +63,11 @@ DT_CONVERGENCE = {"teams": 256, "seed": 0, "horizon_s": 30.0,
                   "failed_steps": [5, 0, 0]}
 DEFAULT_DT = 0.01  # 0.01 -> 0.005 changes the fraction by 0.78 points; 0.02 -> 0.01 by 4.7
 DEFAULT_STEPS = 3000  # T = 30 s
+#: Teams per compiled call. A step's few teams whose warm face fails cost the fallback
+#: stages about the same at any batch width, so wider chunks amortize them (float64, 300
+#: steps: 47k team-steps/s at 500, 77k at 1,000, 73k-80k at 2,000-4,000); 2,000 teams
+#: keep the rollout's buffers near 128 MiB.
+DEFAULT_CHUNK = 2000
 
 
 def ordered_partitions(num_tasks: int = NUM_TASKS, min_levels: int = 2) -> list:
@@ -120,7 +125,7 @@ class MonteCarloSettings:
     value_functions: str = "learned"
     dt: float = DEFAULT_DT
     num_steps: int = DEFAULT_STEPS
-    chunk: int = 500
+    chunk: int = DEFAULT_CHUNK
     box: float = 2.0
     kappa_range: tuple = (1.0, 100.0)
     l_range: tuple = (1e-2, 1e-1)
@@ -493,7 +498,7 @@ def scenario_memory_bytes(spec, teams: int, chunk: int, num_devices: int = 1) ->
     return int(BASE_BYTES + per6 * (4096 * int(teams) + 65536 * chunk))
 
 
-def run_scenario_montecarlo(spec, teams: int, seed: int = 0, chunk: int = 500,
+def run_scenario_montecarlo(spec, teams: int, seed: int = 0, chunk: int = DEFAULT_CHUNK,
                             tolerance: float = 1e-2, value_functions=None,
                             progress: bool = True, devices=None) -> dict:
     """The study over N teams drawn from a scenario file (`prioqp montecarlo --scenario`).

@@ -9,9 +9,10 @@ through its batching rule; a single ``solve_qp`` is a batch of one):
 2. *Warm faces* (warm starts only): every problem, batch-wide, no loop
    (:func:`prioqp_jax.qp.stages.warm_stage`).
 3. *Fast path*: principal pivoting, 4. *QR face solves* and 5. the *safeguarded path*,
-   each on the problems that need it only, in chunks of ``chunk`` problems gathered from
-   the batch (:func:`prioqp_jax.qp.batching.for_lanes`; a cold start's fast path slices the
-   whole batch). A vmapped while loop runs every lane of a chunk as long as the slowest, so
+   each on the problems that need it only, in chunks of ``chunk`` problems (the two rare
+   stages: ``QR_CHUNK`` and ``SAFEGUARD_CHUNK``) gathered from the batch
+   (:func:`prioqp_jax.qp.batching.for_lanes`; a cold start's fast path slices the whole
+   batch). A vmapped while loop runs every lane of a chunk as long as the slowest, so
    one hard problem holds up its own chunk only, and a rare stage costs a chunk or two.
 6. *Proximal outer steps* for a singular Hessian, then back to 3. for those problems.
 7. *Statuses* from the checks on the unscaled data (:mod:`prioqp_jax.qp.certificate`).
@@ -56,6 +57,18 @@ from prioqp_jax.qp.stages import (
     split_rows,
     warm_stage,
 )
+
+
+#: Lanes per chunk of the QR face stage and of the safeguarded stage (at most ``chunk``).
+#: They run on few lanes (in a warm-started closed loop: ~10 of 500 teams reach the QR
+#: stage and ~0.4 the safeguarded one per step), and a gathered chunk costs its full width
+#: whatever number of its slots are real, for as many iterations as its slowest lane: the
+#: safeguarded loop over a 64-lane chunk cost 100 ms per call for one or two real lanes.
+#: (QR chunks of 16 or 8 lanes left two float32 problems of the l >= 1e-6 family SOLVED
+#: with z 1.8e-3 away from DAQP's instead of 1e-4: the batched kernels of narrower batches
+#: round differently, and those faces are ill-conditioned.)
+QR_CHUNK = 32
+SAFEGUARD_CHUNK = 4
 
 
 class SolveSettings(NamedTuple):
@@ -106,17 +119,17 @@ def batched_solve(data: LaneData, init: QPSolution | None, s: SolveSettings) -> 
         lanes = for_lanes(jax.vmap(lambda a: warm_stage(*a, cfg=cfg)), (data, center, lanes),
                           lanes, every, chunk)
 
-    def stage(lanes, center, fn, code):
-        """``fn`` on the problems at stage ``code``, in chunks."""
+    def stage(lanes, center, fn, code, size):
+        """``fn`` on the problems at stage ``code``, in chunks of ``size``."""
         return for_lanes(jax.vmap(lambda a: fn(*a, cfg=cfg)), (data, center, lanes), lanes,
-                         lanes.stage == code, chunk)
+                         lanes.stage == code, min(chunk, size))
 
     def body(st: _Loop) -> _Loop:
         busy = st.lanes.stage != Stage.DONE
         # 3.-5. the fast path, the QR face solves, the safeguarded path
-        lanes = stage(st.lanes, st.center, fast_stage, Stage.FAST)
-        lanes = stage(lanes, st.center, qr_stage, Stage.QR)
-        lanes = stage(lanes, st.center, safeguard_stage, Stage.SAFEGUARD)
+        lanes = stage(st.lanes, st.center, fast_stage, Stage.FAST, chunk)
+        lanes = stage(lanes, st.center, qr_stage, Stage.QR, QR_CHUNK)
+        lanes = stage(lanes, st.center, safeguard_stage, Stage.SAFEGUARD, SAFEGUARD_CHUNK)
         # 6. another proximal step where a singular Hessian's step is not the answer yet
         moved = busy & lanes.singular
         move = jnp.max(jnp.abs(lanes.z - st.center), axis=-1)
