@@ -175,8 +175,8 @@ def test_infeasible_problems_are_primal_infeasible_with_a_certificate(dtype):
             n_det += 1
             _check_farkas(batch.G[k], batch.h[k], out.y_ineq[k])
         else:
-            assert dtype == F32 and _infeasibility_margin(batch.G[k], batch.h[k]) < 1e-2, (
-                k, st[k], _infeasibility_margin(batch.G[k], batch.h[k]))
+            margin = _infeasibility_margin(batch.G[k], batch.h[k])
+            assert dtype == F32 and margin < 1e-2, (k, st[k], margin)
     assert n_inf >= 30 and n_det >= n_inf - 2, (n_inf, n_det)
 
 

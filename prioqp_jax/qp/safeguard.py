@@ -110,6 +110,23 @@ def _proves_infeasible(gap, resid, size_terms, dtype):
     return (gap > 0) & (gap * jnp.sqrt(ulp) >= resid) & (gap >= 64 * ulp * size_terms)
 
 
+def _unit_max(r):
+    """``r`` scaled to ``|r|_inf = 1`` (zero stays zero)."""
+    return r / jnp.maximum(jnp.max(jnp.abs(r), initial=0.0), jnp.finfo(r.dtype).tiny)
+
+
+def _ray_gap_and_residual(rq: RowQP, r):
+    """``(-d'r, |C'r|_2)`` of a candidate ray ``r (K,)``."""
+    return -(rq.d @ r), jnp.sqrt(jnp.sum(jnp.square(rq.C.T @ r)))
+
+
+def _ray_proves(rq: RowQP, r):
+    """``r`` proves the rows infeasible (:func:`_proves_infeasible`), finite and nonzero."""
+    gap, resid = _ray_gap_and_residual(rq, r)
+    proves = _proves_infeasible(gap, resid, jnp.abs(rq.d) @ jnp.abs(r), r.dtype)
+    return proves & jnp.all(jnp.isfinite(r)) & jnp.any(r != 0)
+
+
 def dual_active_set(rq: RowQP, w0, W0, *, eps, tol, max_iter, skip=False) -> LoopResult:
     """Run the proximal dual active-set loop (module docstring) from ``w0`` on ``W0``.
 
@@ -177,16 +194,11 @@ def farkas_ray(rq: RowQP, w, eps):
 
     def inverse_iteration(_, r):
         r = cho_solve(L, r)
-        r = jnp.where(is_eq, r, jnp.maximum(r, 0.0))
-        return r / jnp.maximum(jnp.max(jnp.abs(r), initial=0.0), jnp.finfo(r.dtype).tiny)
+        return _unit_max(jnp.where(is_eq, r, jnp.maximum(r, 0.0)))
 
     r = lax.fori_loop(0, RAY_ITERATIONS, inverse_iteration, jnp.where(a, w, 0.0))
     r = jnp.where(a, r, 0.0)
-    gap = -(rq.d @ r)
-    resid = jnp.sqrt(jnp.sum(jnp.square(rq.C.T @ r)))
-    proves = _proves_infeasible(gap, resid, jnp.abs(rq.d) @ jnp.abs(r), r.dtype)
-    proves = proves & jnp.all(jnp.isfinite(r)) & jnp.any(r != 0)
-    return r, proves
+    return r, _ray_proves(rq, r)
 
 
 def least_violation_ray(rq: RowQP, z0):
@@ -215,33 +227,30 @@ def least_violation_ray(rq: RowQP, z0):
 
     def ray_score(v):
         """``(r, |C'r| / -d'r)`` of ``v`` scaled to max 1 (``inf`` where not a ray)."""
-        r = v / jnp.maximum(jnp.max(jnp.abs(v), initial=0.0), jnp.finfo(dtype).tiny)
-        gap = -(d @ r)
-        resid = jnp.sqrt(jnp.sum(jnp.square(C.T @ r)))
+        r = _unit_max(v)
+        gap, resid = _ray_gap_and_residual(rq, r)
         score = jnp.where(gap > 0, resid / jnp.where(gap > 0, gap, 1.0), jnp.inf)
         return r, jnp.where(jnp.isfinite(score), score, jnp.inf)
 
     def step(_, carry):
-        z, best_r, best_score = carry
-        v = violation(z)
+        z, v, best_r, best_score = carry
         S = is_eq | (v > 0)
         A = jnp.concatenate([jnp.where(S[:, None], C, 0.0), root_mu * jnp.eye(n, dtype=dtype)])
         rhs = jnp.concatenate([jnp.where(S, d, 0.0), root_mu * z])
         Q, R = jnp.linalg.qr(A)
         dz = jax.scipy.linalg.solve_triangular(R, Q.T @ rhs) - z
         f = jax.vmap(lambda t: jnp.sum(jnp.square(violation(z + t * dz))))(lengths)
-        z = z + lengths[jnp.argmin(f)] * dz
-        z = jnp.where(jnp.all(jnp.isfinite(z)), z, carry[0])
-        r, score = ray_score(violation(z))
+        z_next = z + lengths[jnp.argmin(f)] * dz
+        z = jnp.where(jnp.all(jnp.isfinite(z_next)), z_next, z)
+        v = violation(z)
+        r, score = ray_score(v)
         better = score < best_score
-        return z, jnp.where(better, r, best_r), jnp.where(better, score, best_score)
+        return z, v, jnp.where(better, r, best_r), jnp.where(better, score, best_score)
 
-    r0, score0 = ray_score(violation(z0))
-    _, r, _ = lax.fori_loop(0, VIOLATION_STEPS, step, (z0, r0, score0))
-    gap = -(d @ r)
-    resid = jnp.sqrt(jnp.sum(jnp.square(C.T @ r)))
-    proves = _proves_infeasible(gap, resid, jnp.abs(d) @ jnp.abs(r), dtype)
-    return r, proves & jnp.all(jnp.isfinite(r)) & jnp.any(r != 0)
+    v0 = violation(z0)
+    r0, score0 = ray_score(v0)
+    _, _, r, _ = lax.fori_loop(0, VIOLATION_STEPS, step, (z0, v0, r0, score0))
+    return r, _ray_proves(rq, r)
 
 
 def polish(rq: RowQP, w, eps, steps=3):
