@@ -19,9 +19,19 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE_DIR))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 2**30))  # LRU, bytes
 
-# Tests that need two host devices set this before JAX initialises; everything else
-# runs on one CPU device as CI does.
-os.environ.setdefault("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))
+# XLA's CPU compiler at its lowest optimization level and with its older fusion emitters:
+# a solve_qp program (n = 8, m = 10, batch 64) compiles in 6 s instead of 18 s (and runs in
+# 4.4 ms instead of 3.5 ms); tests/test_qp.py from an empty cache 288 s instead of 435 s
+# (2 cores, 2026-12-19). A long rollout runs slower (the 30,000-step hexagon 65 s instead
+# of 26 s), but compilation is most of the suite. The tests check answers, not speed; the
+# benchmarks time XLA's defaults. Set PRIOQP_TEST_XLA_DEFAULTS=1 to test those instead.
+# Appended to the environment, so the tests' subprocesses compile the same way; tests that
+# need two host devices add their flag to these.
+FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+if os.environ.get("PRIOQP_TEST_XLA_DEFAULTS") != "1":
+    _flags = os.environ.get("XLA_FLAGS", "")
+    if FAST_COMPILE_FLAGS not in _flags:  # (xdist workers inherit the controller's)
+        os.environ["XLA_FLAGS"] = f"{_flags} {FAST_COMPILE_FLAGS}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

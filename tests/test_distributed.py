@@ -54,8 +54,9 @@ SCRIPT = textwrap.dedent(
 
 @pytest.mark.slow
 def test_sharded_equals_single_device():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+               + " --xla_force_host_platform_device_count=2")
     out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True,
                          text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
@@ -95,7 +96,7 @@ def test_two_processes_return_what_one_process_returns(tmp_path):
     base = [sys.executable, "-m", "prioqp_jax.cli", "montecarlo", "--teams", "6", "--steps",
             "10", "--dt", "0.05", "--value-functions", "analytic", "--chunk", "6",
             "--no-progress"]
-    env = {**os.environ, "XLA_FLAGS": ""}
+    env = dict(os.environ)  # (one device per process, compiled as this process compiles)
     port = _free_port()
     procs = [subprocess.Popen(
         base + ["--out", str(tmp_path / f"p{i}"), "--coordinator", f"127.0.0.1:{port}",
