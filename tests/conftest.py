@@ -1,6 +1,6 @@
 """Test configuration: float64 on (the library itself never touches global JAX config),
-compiled programs kept on disk, and released from memory before a worker runs out of
-memory mappings."""
+programs compiled at XLA's lowest CPU optimization level, kept on disk, and released from
+memory before a worker runs out of memory mappings."""
 
 import functools
 import os
@@ -22,9 +22,9 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 2**30))  # LRU, 
 # XLA's CPU compiler at its lowest optimization level and with its older fusion emitters:
 # a solve_qp program (n = 8, m = 10, batch 64) compiles in 6 s instead of 18 s (and runs in
 # 4.4 ms instead of 3.5 ms); tests/test_qp.py from an empty cache 288 s instead of 435 s
-# (2 cores, 2026-12-19). A long rollout runs slower (the 30,000-step hexagon 65 s instead
-# of 26 s), but compilation is most of the suite. The tests check answers, not speed; the
-# benchmarks time XLA's defaults. Set PRIOQP_TEST_XLA_DEFAULTS=1 to test those instead.
+# (2 cores, 2026-12-19). A long rollout runs slower (the 30,000-step hexagon 64 s instead
+# of 21 s after compiling), but compilation is most of the suite. The tests check answers,
+# not speed; the benchmarks time XLA's defaults. PRIOQP_TEST_XLA_DEFAULTS=1 tests those.
 # Appended to the environment, so the tests' subprocesses compile the same way; tests that
 # need two host devices add their flag to these.
 FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
