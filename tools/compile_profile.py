@@ -33,25 +33,34 @@ _EVENTS = {
 _HIT = "/jax/compilation_cache/cache_hits"
 
 
+_FIELDS = ("compile_s", "trace_s", "programs", "cache_hits", "wall_s")
+
+
 class _Recorder:
-    """Seconds of compilation and tracing, programs and cache hits of the running test."""
+    """Seconds of compilation and tracing, programs and cache hits, per test."""
 
     def __init__(self):
         self.current = "(collection)"
-        self.rows = collections.defaultdict(
-            lambda: {"compile_s": 0.0, "trace_s": 0.0, "programs": 0, "cache_hits": 0,
-                     "wall_s": 0.0})
+        self.rows = collections.defaultdict(lambda: dict.fromkeys(_FIELDS, 0))
 
     def on_duration(self, event, duration, **kwargs):
         key = _EVENTS.get(event)
         if key is not None:
             row = self.rows[self.current]
             row[key] += duration
-            row["programs"] += key == "compile_s"
+            if key == "compile_s":
+                row["programs"] += 1
 
     def on_event(self, event, **kwargs):
         if event == _HIT:
             self.rows[self.current]["cache_hits"] += 1
+
+    def merge(self, rows):
+        """Add another process's rows (an xdist worker's) to these."""
+        for test, row in rows.items():
+            mine = self.rows[test]
+            for k in _FIELDS:
+                mine[k] += row[k]
 
 
 def pytest_addoption(parser):
@@ -62,16 +71,9 @@ def pytest_addoption(parser):
 def pytest_configure(config):
     import jax
 
-    recorder = _Recorder()
-    config._compile_profile = recorder
+    config._compile_profile = recorder = _Recorder()
     jax.monitoring.register_event_duration_secs_listener(recorder.on_duration)
     jax.monitoring.register_event_listener(recorder.on_event)
-    out = Path(config.getoption("--compile-profile")).resolve()
-    config._compile_profile_parts = out.with_name(out.name + ".parts")
-    if not hasattr(config, "workerinput"):  # the controller (or a run without xdist)
-        config._compile_profile_parts.mkdir(parents=True, exist_ok=True)
-        for old in config._compile_profile_parts.glob("*.json"):
-            old.unlink()
 
 
 @pytest.hookimpl(hookwrapper=True)
@@ -85,37 +87,49 @@ def pytest_runtest_protocol(item, nextitem):
 
 
 def pytest_sessionfinish(session):
+    """On an xdist worker: hand the rows to the controller (``pytest_testnodedown``)."""
     config = session.config
-    parts = config._compile_profile_parts
-    parts.mkdir(parents=True, exist_ok=True)
-    (parts / f"{os.getpid()}.json").write_text(json.dumps(config._compile_profile.rows))
+    if hasattr(config, "workeroutput"):
+        config.workeroutput["compile_profile"] = dict(config._compile_profile.rows)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+    """On the xdist controller: add a finished worker's rows."""
+    rows = getattr(node, "workeroutput", {}).get("compile_profile")
+    if rows:
+        node.config._compile_profile.merge(rows)
 
 
 def _by_file(rows):
-    files = collections.defaultdict(collections.Counter)
+    files = collections.defaultdict(lambda: dict.fromkeys(_FIELDS, 0))
     for test, row in rows.items():
-        files[test.split("::")[0]].update(row)
-    return sorted(files.items(), key=lambda kv: -kv[1]["compile_s"])
+        f = files[test.split("::")[0]]
+        for k in _FIELDS:
+            f[k] += row[k]
+    return dict(sorted(files.items(), key=lambda kv: -kv[1]["compile_s"]))
+
+
+def _line(row, name):
+    return (f"{row['compile_s']:10.1f} {row['trace_s']:8.1f} {row['programs']:8d}"
+            f" {row['cache_hits']:10d} {row['wall_s']:8.1f}  {name}")
 
 
 def pytest_terminal_summary(terminalreporter, config):
     if hasattr(config, "workerinput"):
         return
-    rows = {}
-    for part in sorted(config._compile_profile_parts.glob("*.json")):
-        rows.update(json.loads(part.read_text()))
+    rows = dict(config._compile_profile.rows)
+    files = _by_file(rows)
     out = Path(config.getoption("--compile-profile")).resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
-        json.dump({"tests": rows, "files": dict(_by_file(rows))}, f, indent=1)
+        json.dump({"tests": rows, "files": files}, f, indent=1)
     os.replace(f.name, out)
     tr = terminalreporter
     tr.section("compilation per test file (tools.compile_profile)")
     tr.write_line(f"{'compile s':>10} {'trace s':>8} {'programs':>8} {'cache hits':>10}"
                   f" {'tests s':>8}  file")
-    total = collections.Counter()
-    for name, row in _by_file(rows):
-        total.update(row)
-        tr.write_line(f"{row['compile_s']:10.1f} {row['trace_s']:8.1f} {row['programs']:8d}"
-                      f" {row['cache_hits']:10d} {row['wall_s']:8.1f}  {name}")
-    tr.write_line(f"{total['compile_s']:10.1f} {total['trace_s']:8.1f} {total['programs']:8d}"
-                  f" {total['cache_hits']:10d} {total['wall_s']:8.1f}  (all; per test: {out})")
+    for name, row in files.items():
+        tr.write_line(_line(row, name))
+    total = {k: sum(row[k] for row in files.values()) for k in _FIELDS}
+    tr.write_line(_line(total, f"(all; per test: {out})"))
