@@ -249,3 +249,30 @@ def test_montecarlo_degenerate_vertices_vs_daqp():
                     np.zeros((B, 0)))
     r = compare_to_reference(batch, sol.z, sol.status, tol=1e-12)
     assert r["agree"] == B, r
+
+
+def test_montecarlo_dependent_faces_vs_daqp():
+    """6 QPs from the Monte-Carlo at dt 0.01 (team 164 of 300 at seed 0, steps 1824-1838)
+    that used to come back INACCURATE with a KKT residual of 0.2: their optimal face has
+    17 active constraints (rows and bounds) in 16 variables. The fast path's point met the
+    caller's tol (residual 5e-12) but not its stage margin; the safeguarded refinement moved
+    the multipliers along the face's null space below zero and clipped them, and its error
+    did not count the stationarity that broke. Solved cold, and warm from one another."""
+    d = np.load(Path(__file__).parent / "data" / "montecarlo_dependent_faces.npz")
+    B, m = d["h"].shape
+    n = d["q"].shape[1]
+    args = [jnp.asarray(d[k]) for k in ("P", "q", "G", "h", "lb", "ub")]
+    solve = jax.jit(jax.vmap(lambda P, q, G, h, lb, ub, init: solve_qp(
+        P, q, G, h, lb=lb, ub=ub, init=init)))
+    cold = solve(*args, None)
+    warm = solve(*args, jax.tree_util.tree_map(lambda a: jnp.roll(a, 1, axis=0), cold))
+    finite = np.isfinite(d["ub"][0])
+    bound_rows = np.vstack([np.eye(n)[finite], -np.eye(n)[finite]])
+    G = np.concatenate([d["G"], np.broadcast_to(bound_rows, (B,) + bound_rows.shape)], 1)
+    h = np.concatenate([d["h"], d["ub"][:, finite], -d["lb"][:, finite]], 1)
+    batch = QPBatch(d["P"], d["q"], G, h, np.zeros((B, 0, n)), np.zeros((B, 0)))
+    for sol in (cold, warm):
+        assert np.all(np.asarray(sol.status) == QPStatus.SOLVED), np.asarray(sol.status)
+        assert np.all(np.asarray(sol.kkt_residual) <= 1e-9), np.asarray(sol.kkt_residual)
+        r = compare_to_reference(batch, sol.z, sol.status, tol=1e-9)
+        assert r["agree"] == B, r

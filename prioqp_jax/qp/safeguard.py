@@ -254,7 +254,8 @@ def least_violation_ray(rq: RowQP, z0):
 
 
 def polish(rq: RowQP, w, eps, steps=3):
-    """Primal iterative refinement on the final face; returns ``(z~, w, err)``.
+    """Primal iterative refinement on the final face; returns ``(z~, w, err)``, ``err`` the
+    scaled KKT error of the pair, stationarity ``z~ + q~ + C'w = 0`` included.
 
     The dual loop measures slacks through ``Hw + c``, whose rounding error is that of the
     Gram matrix ``H = C C'`` (condition number squared). Here the slack is recomputed from
@@ -272,10 +273,15 @@ def polish(rq: RowQP, w, eps, steps=3):
         return zt - rq.C.T @ dw, w + dw
 
     zt, w = lax.fori_loop(0, steps, refine, (-(rq.qt + rq.C.T @ w), w))
-    w = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
-    # final scaled KKT error measured on z~ itself (used to flag INACCURATE results)
-    err = scaled_kkt_error(rq.d - rq.C @ zt, w, is_eq)
-    return zt, w, err
+    clipped = jnp.where(is_eq, w, jnp.maximum(w, 0.0))
+    # final scaled KKT error measured on z~ itself (used to flag INACCURATE results). On a
+    # face of dependent rows the corrections also move w along the null space of C_W' and
+    # can take a multiplier below zero while z~ stays put; clipping it breaks stationarity
+    # by C'(clipped - w), which the error must count (it is not small then: a face of 17
+    # active constraints in 16 variables lost 1.8 here).
+    err = jnp.maximum(scaled_kkt_error(rq.d - rq.C @ zt, clipped, is_eq),
+                      jnp.max(jnp.abs(rq.C.T @ (clipped - w)), initial=0.0))
+    return zt, clipped, err
 
 
 def refine_face(rq: RowQP, w, eps, tol):

@@ -326,8 +326,16 @@ def safeguard_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> 
     res = safeguarded_solve(rq, join_multipliers(w0, mh0, ml0, cfg.box), eps=cfg.eps,
                             tol=cfg.tol, max_iter=jnp.maximum(cfg.max_iter - prev.iterations, 0))
     w, mu_hi, mu_lo = split_multipliers(res.w, k, n, cfg.box)
-    return _result(data, insp, sq, res.zt, w, mu_hi, mu_lo, res.err,
-                   prev.iterations + res.iterations, res.converged, res.infeasible, Stage.DONE,
-                   cfg)
+    out = _result(data, insp, sq, res.zt, w, mu_hi, mu_lo, res.err,
+                  prev.iterations + res.iterations, res.converged, res.infeasible, Stage.DONE,
+                  cfg)
+    # The point this stage came with (the fast path's or the QR stage's) is kept when it
+    # satisfies the original problem better: on a face of dependent rows the earlier
+    # point can be within the caller's tol while the loop's face refinement is not.
+    earlier = ~out.infeasible & (prev.residual < out.residual)
+    return jax.tree_util.tree_map(
+        lambda old, new: jnp.where(earlier, old, new),
+        prev._replace(iterations=out.iterations, converged=out.converged, stage=out.stage),
+        out)
 
 
