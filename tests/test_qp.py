@@ -92,7 +92,9 @@ def test_nonfinite_input_gives_status_and_finite_z():
 
 
 def test_max_iter_gives_status_and_best_iterate():
-    rng = np.random.default_rng(5)
+    # (a problem that one iteration cannot solve: a point that already satisfies the KKT
+    # conditions within tol is SOLVED however it was reached)
+    rng = np.random.default_rng(6)
     batch = dense_family(rng, 1, 8, 14)
     args = [jnp.asarray(x[0]) for x in batch]
     sol = solve_qp(*args, max_iter=1)

@@ -46,6 +46,10 @@ _STAGE_TOL = {8: 1e-13, 4: 1e-6}
 _EPS = {8: 1e-12, 4: 1e-5}
 # The certificate's default tolerance (kkt_residual, relative, in the caller's units).
 _CERT_TOL = {8: 1e-9, 4: 1e-4}
+# float64: a stage's point is final once its kkt_residual is within this fraction of tol
+# (1e-11 at the default). float32 keeps the stages' own tests: a Gram-based float32 point
+# can meet its residual while z is 4e-3 off on an ill-conditioned face (stages.py).
+_ACCEPT_FRACTION = {8: 1e-4, 4: 0.0}
 
 
 def _size(dtype) -> int:
@@ -64,7 +68,8 @@ def _settings(dtype, m, p, n, has_bounds, dense, tol, max_iter, chunk) -> SolveS
     max_iter = 3 * k + 20 if max_iter is None else validate_max_iter(max_iter)
     size = _size(dtype)
     stages = Settings(tol=min(_STAGE_TOL[size], tol / 100), eps=_EPS[size], max_iter=max_iter,
-                      box=has_bounds and not dense, bound_rows=has_bounds and dense)
+                      box=has_bounds and not dense, bound_rows=has_bounds and dense,
+                      accept=_ACCEPT_FRACTION[size] * tol)
     return SolveSettings(stages=stages, tol=tol, chunk=int(chunk))
 
 

@@ -13,16 +13,18 @@ the problem still needs:
    (:mod:`prioqp_jax.qp.pivot`), from the warm face or from scratch, then one refinement
    step with the tableau's face inverse. In float32 a face whose Gram matrix is
    ill-conditioned goes to the QR stage (a Gram-based point loses ``kappa(H_aa)`` ulp); in
-   float64 so does a face it cannot certify (dependent active rows, ~0.5 % of the paper
-   family).
+   float64 so does every point it cannot certify (dependent active rows, a pivot broken by
+   roundoff).
 3. :func:`qr_stage`: the QR face solve (:mod:`prioqp_jax.qp.face`) from the fast path's own
    face.
 4. :func:`safeguard_stage`: the proximal dual active-set loop, face refinement and the
    Farkas ray (:mod:`prioqp_jax.qp.safeguard`); every problem ends here at the latest.
 
 :mod:`prioqp_jax.qp.driver` runs them over a batch, each stage on the problems that need it.
-A stage *certifies* a point when its scaled KKT error is within ``FAST_MARGIN * tol``; the
-final status is decided on the unscaled point (:mod:`prioqp_jax.qp.certificate`).
+A stage *certifies* a point when its scaled KKT error is within ``FAST_MARGIN * tol``, or
+(``Settings.accept``, float64) when its ``kkt_residual`` in the caller's units is already
+within a small fraction of the caller's tol; the final status is decided on the unscaled
+point (:mod:`prioqp_jax.qp.certificate`).
 """
 
 from __future__ import annotations
@@ -78,6 +80,8 @@ class Settings(NamedTuple):
         max_iter: iteration cap (pivots + safeguarded steps).
         box: bounds are handled as bounds (diagonal Hessian with bounds).
         bound_rows: bounds enter as rows (dense Hessian with bounds).
+        accept: a stage's point is final (``DONE``, converged) once its ``kkt_residual`` on
+            the original problem is at most this, whatever its scaled error (0: never).
     """
 
     tol: float
@@ -85,6 +89,7 @@ class Settings(NamedTuple):
     max_iter: int
     box: bool
     bound_rows: bool
+    accept: float = 0.0
 
 
 class LaneData(NamedTuple):
@@ -227,7 +232,13 @@ def _result(data: LaneData, insp: Inspection, sq: ScaledQP, zt, w, mu_hi, mu_lo,
     farkas = run_if(ray, lambda: farkas_certificate(data.G, data.h, data.A, data.b, data.lb,
                                                     data.ub, y_ineq, y_eq, ylb, yub),
                     jnp.zeros((), bool))
-    return r._replace(residual=residual, infeasible=ray & farkas & insp.good)
+    # A point that already keeps the solver's promise in the caller's units is final: the
+    # scaled error is measured in other units, and on degenerate or dependent faces it
+    # stays above the stage margin at points whose residual is 1e-14..1e-11.
+    accepted = (residual <= cfg.accept) & insp.good & ~trivial & ~ray & jnp.all(jnp.isfinite(z))
+    return r._replace(residual=residual, infeasible=ray & farkas & insp.good,
+                      converged=r.converged | accepted,
+                      stage=jnp.where(accepted, Stage.DONE, r.stage).astype(jnp.int32))
 
 
 def _certified(pt, cfg: Settings):
@@ -282,13 +293,18 @@ def fast_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneR
     if low_precision(sq.C.dtype):
         face = pr.basis[:, None] & pr.basis[None, :]
         needs_qr = jnp.max(jnp.where(face, jnp.abs(pr.T), 0.0), initial=0.0) > ILL_CONDITIONED_FACE
+        # (an ill-conditioned face goes to the QR first even when the Gram-based point
+        # missed the tolerance: the QR point usually passes, and the QR stage hands on to
+        # the safeguarded path what it cannot certify)
+        stage = jnp.where(needs_qr & pr.done, Stage.QR,
+                          jnp.where(fast, Stage.DONE, Stage.SAFEGUARD))
     else:
-        needs_qr = ~fast
-    # (an ill-conditioned face goes to the QR first even when the Gram-based point missed
-    # the tolerance: the QR point usually passes, and the QR stage hands on to the
-    # safeguarded path what it cannot certify)
-    stage = jnp.where(needs_qr & pr.done, Stage.QR,
-                      jnp.where(fast, Stage.DONE, Stage.SAFEGUARD))
+        # Everything not certified goes to the QR face solve first, also after a pivot
+        # that roundoff broke: that happens on faces of dependent rows (at rest with
+        # saturated inputs, 8 rows and up to 12 bounds meet in 16 variables), where the QR
+        # stage's face exchanges finish ~70 % of such lanes at a quarter of the
+        # safeguarded loop's cost.
+        stage = jnp.where(fast, Stage.DONE, Stage.QR)
     return _result(data, insp, sq, pt.zt, pt.w, pt.mu_hi, pt.mu_lo, pt.err,
                    prev.iterations + pr.iterations, fast & (stage == Stage.DONE),
                    jnp.zeros((), bool), stage, cfg)
@@ -310,7 +326,8 @@ def qr_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneRes
     out = _result(data, insp, sq, zt, w, mu_hi, mu_lo, err, prev.iterations, ok,
                   jnp.zeros((), bool), jnp.where(ok, Stage.DONE, Stage.SAFEGUARD), cfg)
     # not certified: on to the safeguarded path from the fast path's multipliers
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), out,
+    take = ok | out.converged
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(take, a, b), out,
                                   prev._replace(stage=out.stage))
 
 
