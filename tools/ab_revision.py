@@ -10,11 +10,19 @@ the working tree's time to the revision's per round (median and range) and of th
 times. Writes ``ab_revision.json``.
 
     taskset -c 0 python tools/ab_revision.py --rev HEAD~1 --out results/benchmarks
+
+``--workload montecarlo`` times the closed loop instead: the Monte-Carlo study's rollout
+(``prioqp montecarlo``'s teams at seed 0, ``--teams`` teams, ``--steps`` steps of ``--dt``)
+as each version builds and runs it; its answers are each version's failed steps and the
+largest difference of the final states. Writes ``ab_revision_montecarlo.json``.
+
+    python tools/ab_revision.py --rev HEAD~1 --workload montecarlo --teams 300 --steps 3000 --rounds 2
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import io
 import json
 import os
@@ -59,17 +67,72 @@ def import_revision(rev: str, into: str):
     return importlib.import_module(_ALIAS)
 
 
+def montecarlo_rollout(pkg, teams: int, steps: int, dt: float, dtype: str):
+    """A jitted rollout of the Monte-Carlo study's first ``teams`` teams (seed 0) as the
+    package ``pkg`` builds and runs it, and its argument."""
+    mc = importlib.import_module(pkg.__name__ + ".paper.montecarlo")
+    sim = importlib.import_module(pkg.__name__ + ".simulate")
+    st = mc.MonteCarloSettings(teams=teams, num_steps=steps, dt=dt, chunk=teams, dtype=dtype)
+    draw = mc.draw_teams(st, jax.random.PRNGKey(0))
+    scen, axes = mc.build_shared_scenarios(draw, st, np.arange(teams))
+    config = st.sim_config()
+    return jax.jit(lambda sc: sim.simulate_batch(sc, config, in_axes=axes)), scen
+
+
+def ab_montecarlo(old, args) -> dict:
+    """Both versions' Monte-Carlo rollouts: answers, then alternating timed rounds."""
+    fns = {}
+    for k, pkg in (("rev", old), ("tree", prioqp_jax)):
+        f, scen = montecarlo_rollout(pkg, args.teams, args.steps, args.dt, args.dtype)
+        fns[k] = (lambda f=f, scen=scen: f(scen))
+    out = {k: jax.block_until_ready(f()) for k, f in fns.items()}  # (compiles)
+    xT = {k: np.asarray(v.x[:, -1], np.float64) for k, v in out.items()}
+    check = dict(failed_steps={k: int(np.sum(np.asarray(v.failed_steps))) for k, v in out.items()},
+                 max_abs_dxT=float(np.max(np.abs(xT["rev"] - xT["tree"]))))
+    print("answers:", check)
+    times = {k: [] for k in fns}
+    for _ in range(args.rounds):
+        for k, f in fns.items():
+            t = time.perf_counter()
+            jax.block_until_ready(f())
+            times[k].append(time.perf_counter() - t)
+    ratio = np.array(times["tree"]) / np.array(times["rev"])
+    n = args.teams * args.steps
+    res = dict(rev=args.rev, workload="montecarlo", teams=args.teams, steps=args.steps,
+               dt=args.dt, dtype=args.dtype, rounds=args.rounds,
+               devices=[str(d) for d in jax.devices()], load_avg=os.getloadavg(),
+               answers=check, team_steps_per_s={k: n / min(v) for k, v in times.items()},
+               tree_over_rev_time=dict(per_round=ratio.tolist(),
+                                       best=min(times["tree"]) / min(times["rev"])))
+    print(f"{args.rev}: {res['team_steps_per_s']['rev']:,.0f} team-steps/s, working tree: "
+          f"{res['team_steps_per_s']['tree']:,.0f}; working tree / {args.rev} time per round: "
+          + ", ".join(f"{r:.3f}" for r in ratio))
+    return res
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rev", default="HEAD", help="git revision to compare against")
-    ap.add_argument("--batch", type=int, default=32768)
+    ap.add_argument("--workload", choices=("qp", "montecarlo"), default="qp")
+    ap.add_argument("--batch", type=int, default=32768, help="qp: problems per batch")
+    ap.add_argument("--teams", type=int, default=300, help="montecarlo: teams")
+    ap.add_argument("--steps", type=int, default=3000, help="montecarlo: steps")
+    ap.add_argument("--dt", type=float, default=0.01, help="montecarlo: time step (s)")
     ap.add_argument("--rounds", type=int, default=15)
     ap.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     ap.add_argument("--out", default="results/benchmarks/")
     args = ap.parse_args()
-    if args.batch < 1 or args.rounds < 1:
-        raise SystemExit("--batch and --rounds must be positive")
+    if min(args.batch, args.rounds, args.teams, args.steps) < 1 or not args.dt > 0:
+        raise SystemExit("--batch, --teams, --steps, --rounds and --dt must be positive")
     os.makedirs(args.out, exist_ok=True)
+    if args.workload == "montecarlo":
+        with tempfile.TemporaryDirectory() as tmp:
+            res = ab_montecarlo(import_revision(args.rev, tmp), args)
+        path = os.path.join(args.out, "ab_revision_montecarlo.json")
+        with open(path, "w") as f:
+            json.dump(res, f, indent=1)
+        print("wrote", path)
+        return
     with tempfile.TemporaryDirectory() as tmp:
         old = import_revision(args.rev, tmp)
         B = args.batch
