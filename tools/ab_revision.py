@@ -67,6 +67,24 @@ def import_revision(rev: str, into: str):
     return importlib.import_module(_ALIAS)
 
 
+def alternating_rounds(fns: dict, rounds: int) -> dict:
+    """Seconds of each call of ``fns`` (name -> thunk), in ``rounds`` alternating rounds."""
+    times = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, f in fns.items():
+            t = time.perf_counter()
+            jax.block_until_ready(f())
+            times[k].append(time.perf_counter() - t)
+    return times
+
+
+def write_json(res: dict, out: str, name: str) -> None:
+    path = os.path.join(out, name)
+    with open(path, "w") as f:
+        json.dump(res, f, indent=1)
+    print("wrote", path)
+
+
 def montecarlo_rollout(pkg, teams: int, steps: int, dt: float, dtype: str):
     """A jitted rollout of the Monte-Carlo study's first ``teams`` teams (seed 0) as the
     package ``pkg`` builds and runs it, and its argument."""
@@ -90,12 +108,7 @@ def ab_montecarlo(old, args) -> dict:
     check = dict(failed_steps={k: int(np.sum(np.asarray(v.failed_steps))) for k, v in out.items()},
                  max_abs_dxT=float(np.max(np.abs(xT["rev"] - xT["tree"]))))
     print("answers:", check)
-    times = {k: [] for k in fns}
-    for _ in range(args.rounds):
-        for k, f in fns.items():
-            t = time.perf_counter()
-            jax.block_until_ready(f())
-            times[k].append(time.perf_counter() - t)
+    times = alternating_rounds(fns, args.rounds)
     ratio = np.array(times["tree"]) / np.array(times["rev"])
     n = args.teams * args.steps
     res = dict(rev=args.rev, workload="montecarlo", teams=args.teams, steps=args.steps,
@@ -128,10 +141,7 @@ def main():
     if args.workload == "montecarlo":
         with tempfile.TemporaryDirectory() as tmp:
             res = ab_montecarlo(import_revision(args.rev, tmp), args)
-        path = os.path.join(args.out, "ab_revision_montecarlo.json")
-        with open(path, "w") as f:
-            json.dump(res, f, indent=1)
-        print("wrote", path)
+        write_json(res, args.out, "ab_revision_montecarlo.json")
         return
     with tempfile.TemporaryDirectory() as tmp:
         old = import_revision(args.rev, tmp)
@@ -159,12 +169,7 @@ def main():
                                              tol=tol, max_rel_err=float(np.max(e)))
         print("answers:", check)
 
-        times = {k: [] for k in fns}
-        for _ in range(args.rounds):
-            for k, f in fns.items():
-                t = time.perf_counter()
-                jax.block_until_ready(f())
-                times[k].append(time.perf_counter() - t)
+        times = alternating_rounds(fns, args.rounds)
     ratio = np.array(times["tree"]) / np.array(times["rev"])
     res = dict(rev=args.rev, batch=B, dtype=args.dtype, rounds=args.rounds,
                devices=[str(d) for d in jax.devices()], load_avg=os.getloadavg(),
@@ -177,10 +182,7 @@ def main():
     print(f"{args.rev}: {res['qp_per_s']['rev']:,.0f} QP/s, working tree: "
           f"{res['qp_per_s']['tree']:,.0f} QP/s; working tree / {args.rev} time per round: "
           f"median {np.median(ratio):.3f} (range {ratio.min():.3f}-{ratio.max():.3f})")
-    path = os.path.join(args.out, "ab_revision.json")
-    with open(path, "w") as f:
-        json.dump(res, f, indent=1)
-    print("wrote", path)
+    write_json(res, args.out, "ab_revision.json")
 
 
 if __name__ == "__main__":
