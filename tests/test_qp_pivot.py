@@ -184,3 +184,58 @@ def test_float64_faces_the_fast_path_cannot_certify_are_settled_by_the_qr_stage(
     sub = type(batch)(*(np.asarray(x)[flagged] for x in batch))
     r = compare_to_reference(sub, np.asarray(sol.z)[flagged], np.asarray(sol.status)[flagged])
     assert r["disagree"] == 0 and r["agree"] + r["certified"] == len(flagged), r
+
+
+def test_box_face_solve_is_the_row_face_solve_without_bound_rows():
+    """The QR face solve with bounds as bounds (free variables only in the QR) reaches
+    DAQP's point from the empty face and from DAQP's own face, with the bound rows' QR
+    (face_solve on the rows-only view) agreeing."""
+    from prioqp_jax.qp.face import box_face_solve, face_solve
+    from prioqp_jax.qp.problems import reference_solve
+    from prioqp_jax.qp.rows import RowQP
+
+    rng = np.random.default_rng(3)
+    B, n, k = 40, 4, 3
+    C = rng.normal(size=(B, k, n))
+    C /= np.linalg.norm(C, axis=-1, keepdims=True)
+    d = rng.uniform(-0.5, 0.5, size=(B, k))
+    q = rng.normal(size=(B, n)) * 2
+    lo, hi = -rng.uniform(0.2, 1, size=(B, n)), rng.uniform(0.2, 1, size=(B, n))
+    lo[:, 0] = -np.inf  # an absent bound
+    is_eq = np.zeros(k, bool)
+    ref, faces = [], []
+    for i in range(B):
+        fin = np.isfinite(lo[i])
+        G2 = np.vstack([C[i], np.eye(n), -np.eye(n)[fin]])
+        h2 = np.concatenate([d[i], hi[i], -lo[i][fin]])
+        x, ok = reference_solve(np.ones(n), q[i], G2, h2)
+        assert ok
+        ref.append(x)
+        faces.append((np.abs(C[i] @ x - d[i]) <= 1e-10, np.abs(x - hi[i]) <= 1e-10,
+                      np.abs(x - lo[i]) <= 1e-10))
+    ref = np.array(ref)
+    a0 = np.array([f[0] for f in faces], float)
+    fh0, fl0 = np.array([f[1] for f in faces]), np.array([f[2] for f in faces])
+    eq = jnp.asarray(is_eq)
+
+    @jax.jit
+    @jax.vmap
+    def both(C, d, q, lo, hi, w, fh, fl):
+        pt = box_face_solve(C, d, q, lo, hi, eq, w, fh, fl, 1e-13, passes=16)
+        eye = jnp.eye(n)
+        has_lo = lo > -jnp.inf
+        Cr = jnp.concatenate([C, eye, jnp.where(has_lo[:, None], -eye, 0.0)])
+        dr = jnp.concatenate([d, hi, jnp.where(has_lo, -lo, 1.0)])
+        er = jnp.concatenate([eq, jnp.zeros(2 * n, bool)])
+        wr = jnp.concatenate([w, fh.astype(w.dtype), fl.astype(w.dtype)])
+        rq = RowQP(Cr, dr, q, er, Cr @ Cr.T, dr + Cr @ q)
+        zr, _, err_r = face_solve(rq, wr, 1e-13, passes=16)
+        return pt.zt, pt.err, zr, err_r
+
+    args = tuple(map(jnp.asarray, (C, d, q, lo, hi)))
+    none = jnp.zeros((B, n), bool)
+    for w, fh, fl in [(jnp.zeros((B, k)), none, none), (jnp.asarray(a0), fh0, fl0)]:
+        z, err, zr, err_r = both(*args, w, jnp.asarray(fh), jnp.asarray(fl))
+        assert float(jnp.max(err)) <= 1e-12
+        np.testing.assert_allclose(np.asarray(z), ref, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(zr), ref, atol=1e-9)

@@ -17,15 +17,21 @@ method, one change per pass:
 
 It stops once the scaled KKT error is at most ``tol`` or nothing is left to change (most
 calls: after the first QR), and after ``passes`` QRs at most; the best point is kept.
+
+With bounds as bounds (:func:`box_face_solve`) the variables at a bound are fixed and leave
+the QR: it factors the face rows restricted to the free variables, ``k`` rows instead of
+``k + 2n`` (a bound row ``e_j`` is orthogonal to every free column, so this is the same QR
+with the face's bound rows taken first). Bounds enter, leave and are exchanged like rows.
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import lax
 
 from prioqp_jax.qp.linalg import face_backward, face_forward, face_qr
-from prioqp_jax.qp.pivot import scaled_kkt_error
+from prioqp_jax.qp.pivot import FacePoint, scaled_kkt_error
 from prioqp_jax.qp.rows import RowQP
 
 #: QR passes (face changes) at most.
@@ -90,3 +96,99 @@ def face_solve(rq: RowQP, w, tol, passes: int = FACE_PASSES):
             jnp.ones((), bool))
     _, _, (zt, wa, err), _ = lax.while_loop(lambda c: c[3] & (c[0] < passes), one_pass, init)
     return zt, jnp.where(is_eq, wa, jnp.maximum(wa, 0.0)), err
+
+
+def box_face_solve(C, d, qt, lo, hi, is_eq, w, fix_hi, fix_lo, tol,
+                   passes: int = FACE_PASSES) -> FacePoint:
+    """:func:`face_solve` with bounds as bounds: the face of rows ``w > 0`` (and the
+    equality rows) with the variables ``fix_hi`` / ``fix_lo`` at their bounds.
+
+    Args:
+        C: ``(k, n)`` scaled rows. d: ``(k,)``. qt: ``(n,)``. lo, hi: ``(n,)`` scaled bounds
+            (``-inf`` / ``+inf``: none). is_eq: ``(k,)`` bool. w: ``(k,)`` multipliers of the
+            starting face; fix_hi, fix_lo: ``(n,)`` bool, its variables at a bound.
+        tol: scaled KKT tolerance. passes: QRs at most (static).
+
+    Returns:
+        The best :class:`~prioqp_jax.qp.pivot.FacePoint` (``z~``, multipliers, scaled KKT
+        error as :func:`~prioqp_jax.qp.pivot.box_point` computes it).
+
+    For a face of rows ``a`` and fixed variables ``F`` (values ``b_F``), the free variables
+    solve ``min 1/2 |z_f|^2 + q~_f'z_f`` s.t. ``C_af z_f = d_a - C_aF b_F``: with
+    ``C_af = R Q``, ``R alpha = d_a - C_aF b_F + C_af q~_f`` and ``R' w_a = -alpha``, and
+    the bound multipliers follow from stationarity on ``F``.
+    """
+    if C.shape[0] == 0:  # bounds only: one all-zero padding row (never violated, never taken)
+        pt = box_face_solve(jnp.zeros((1, C.shape[1]), C.dtype), jnp.ones((1,), C.dtype), qt,
+                            lo, hi, jnp.zeros((1,), bool), jnp.zeros((1,), C.dtype), fix_hi,
+                            fix_lo, tol, passes)
+        return pt._replace(w=pt.w[:0])
+    k, n = C.shape
+    dtype = C.dtype
+    thr = dependent_threshold(dtype)
+    cols = jnp.arange(n)
+    inf = jnp.asarray(jnp.inf, dtype)
+
+    def one_pass(carry):
+        p, a, fh, fl, best, _ = carry
+        free = ~(fh | fl)
+        Cf = jnp.where(free[None, :], C, 0.0)
+        f = face_qr(Cf, a, thr)
+        fixed = jnp.where(fh, hi, jnp.where(fl, lo, 0.0))
+        alpha = face_forward(f, d - C @ fixed + Cf @ qt)
+        wa = face_backward(f, -alpha)
+        # z~ from Q' alpha (at the condition number of the rows; -(q~ + C'w) would go
+        # through R^{-1} twice), the bound multipliers from stationarity on F
+        zt = jnp.where(fh, hi, jnp.where(fl, lo, f.Q.T @ alpha - qt))
+        zhat = -(qt + C.T @ wa)
+        mu_hi, mu_lo = jnp.where(fh, zhat - hi, 0.0), jnp.where(fl, lo - zhat, 0.0)
+        s = d - C @ zt
+        err = jnp.maximum(jnp.maximum(
+            scaled_kkt_error(s, wa, is_eq),
+            jnp.max(jnp.where(free, jnp.maximum(jnp.maximum(zt - hi, lo - zt), 0.0), 0.0),
+                    initial=0.0)),
+            jnp.max(jnp.maximum(-mu_hi, -mu_lo), initial=0.0))
+        ok = jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(wa))
+        pt = FacePoint(zt, wa, jnp.maximum(mu_hi, 0.0), jnp.maximum(mu_lo, 0.0),
+                       jnp.where(ok, err, inf))
+        best = jax.tree_util.tree_map(lambda x, y: jnp.where(pt.err < best.err, x, y), pt, best)
+        # drop: the most negative multiplier (rows not taken carry none and leave the face)
+        cand = jnp.concatenate([jnp.where(is_eq | ~f.taken, inf, wa),
+                                jnp.where(fh, mu_hi, inf), jnp.where(fl, mu_lo, inf)])
+        drop = (jnp.arange(k + 2 * n) == jnp.argmin(cand)) & (jnp.min(cand) < 0)
+        # enter: the most violated row or bound
+        viol = jnp.concatenate([jnp.where(f.taken, 0.0, -s), jnp.where(free, zt - hi, 0.0),
+                                jnp.where(free, lo - zt, 0.0)])
+        viol = jnp.where(jnp.isnan(viol), 0.0, viol)
+        j = jnp.argmax(viol)
+        enter = (jnp.max(viol) > 0) & ~jnp.any(drop)
+        sign = jnp.where(j < k + n, 1.0, -1.0).astype(dtype)
+        unit = sign * (cols == (j - k) % n).astype(dtype)  # a bound's row, +-e_i
+        cj = jnp.where(j < k, C[jnp.minimum(j, k - 1)], unit)
+        cjf = jnp.where(free, cj, 0.0)
+        coef = f.Q @ cjf
+        dependent = (jnp.sqrt(jnp.sum(jnp.square(cjf - f.Q.T @ coef)))
+                     <= thr * jnp.sqrt(jnp.sum(cj * cj)))
+        # c_j = beta_a' C_a + sum_F beta_i (+-e_i): the exchange keeps the multipliers >= 0
+        beta = face_backward(f, coef)
+        rest = cj - C.T @ beta
+        beta_all = jnp.concatenate([beta, jnp.where(fh, rest, 0.0), jnp.where(fl, -rest, 0.0)])
+        mult = jnp.concatenate([wa, mu_hi, mu_lo])
+        on = jnp.concatenate([f.taken & ~is_eq, fh, fl])
+        ratio = jnp.where(on & (beta_all > 0), mult / jnp.where(beta_all > 0, beta_all, 1.0),
+                          inf)
+        leave = ((jnp.arange(k + 2 * n) == jnp.argmin(ratio)) & enter & dependent
+                 & jnp.isfinite(jnp.min(ratio)))
+        out = ~drop & ~leave
+        come = enter & (jnp.arange(k + 2 * n) == j)
+        a = f.taken & out[:k] | come[:k]
+        fh = fh & out[k:k + n] | come[k:k + n]
+        fl = fl & out[k + n:] | come[k + n:]
+        return p + 1, a, fh, fl, best, (best.err > tol) & (jnp.any(drop) | enter)
+
+    zero_n = jnp.zeros((n,), dtype)
+    start = FacePoint(zero_n, jnp.zeros((k,), dtype), zero_n, zero_n, inf)
+    init = (jnp.zeros((), jnp.int32), is_eq | (w > 0), fix_hi, fix_lo & ~fix_hi, start,
+            jnp.ones((), bool))
+    best = lax.while_loop(lambda c: c[5] & (c[0] < passes), one_pass, init)[4]
+    return best._replace(w=jnp.where(is_eq, best.w, jnp.maximum(best.w, 0.0)))

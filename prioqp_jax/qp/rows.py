@@ -1,9 +1,9 @@
 """The scaled problem with its bounds written as rows: what the rare stages work on.
 
-The fast path (:mod:`prioqp_jax.qp.pivot`) keeps bounds as bounds. The stages that run on
-the few problems it cannot certify -- the QR face solve (:mod:`prioqp_jax.qp.face`), the
-safeguarded dual active-set loop (:mod:`prioqp_jax.qp.safeguard`) and the infeasibility
-certificate -- work on rows only: every finite bound becomes the row ``e_j' z~ <= hi_j`` or
+The fast path (:mod:`prioqp_jax.qp.pivot`) and the QR face solve
+(:func:`prioqp_jax.qp.face.box_face_solve`) keep bounds as bounds. The safeguarded dual
+active-set loop (:mod:`prioqp_jax.qp.safeguard`) and the infeasibility certificate work on
+rows only: every finite bound becomes the row ``e_j' z~ <= hi_j`` or
 ``-e_j' z~ <= -lo_j`` (absent bounds are zero padding rows). Their multipliers are the
 bound multipliers.
 """

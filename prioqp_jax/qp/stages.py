@@ -37,7 +37,7 @@ import jax.numpy as jnp
 
 from prioqp_jax.qp.batching import run_if
 from prioqp_jax.qp.certificate import farkas_certificate, kkt_residual
-from prioqp_jax.qp.face import face_solve, low_precision
+from prioqp_jax.qp.face import box_face_solve, face_solve, low_precision
 from prioqp_jax.qp.linalg import cho_solve, cholesky, masked_face_matrix
 from prioqp_jax.qp.pivot import box_point, principal_pivoting, reduced_dual, tableau_polish
 from prioqp_jax.qp.rows import join_multipliers, row_view, split_multipliers
@@ -318,11 +318,14 @@ def qr_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneRes
     k, n = sq.C.shape
     if k + (2 * n if cfg.box else 0) == 0:  # no rows, no bounds: the fast path's answer
         return prev._replace(stage=jnp.asarray(Stage.DONE, jnp.int32))
-    rq = row_view(sq, cfg.box)
     w0, mh0, ml0 = _to_scaled(sq, prev)
-    zt, wx, err = face_solve(rq, join_multipliers(w0, mh0, ml0, cfg.box), cfg.tol)
-    w, mu_hi, mu_lo = split_multipliers(wx, k, n, cfg.box)
-    ok = (err <= FAST_MARGIN * cfg.tol) & jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(wx))
+    if cfg.box:  # bounds as bounds: the QR of the face rows over the free variables
+        zt, w, mu_hi, mu_lo, err = box_face_solve(sq.C, sq.d, sq.qt, sq.lo, sq.hi, sq.is_eq,
+                                                  w0, mh0 > 0, ml0 > 0, cfg.tol)
+    else:
+        zt, w, err = face_solve(row_view(sq, False), w0, cfg.tol)
+        mu_hi = mu_lo = jnp.zeros_like(zt)
+    ok = (err <= FAST_MARGIN * cfg.tol) & jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(w))
     out = _result(data, insp, sq, zt, w, mu_hi, mu_lo, err, prev.iterations, ok,
                   jnp.zeros((), bool), jnp.where(ok, Stage.DONE, Stage.SAFEGUARD), cfg)
     # not certified: on to the safeguarded path from the fast path's multipliers
