@@ -47,7 +47,7 @@ _EPS = {8: 1e-12, 4: 1e-5}
 # The certificate's default tolerance (kkt_residual, relative, in the caller's units).
 _CERT_TOL = {8: 1e-9, 4: 1e-4}
 # float64: a stage's point is final once its kkt_residual is within this fraction of tol
-# (1e-11 at the default). float32 keeps the stages' own tests: a Gram-based float32 point
+# (1e-13 at the default). float32 keeps the stages' own tests: a Gram-based float32 point
 # can meet its residual while z is 4e-3 off on an ill-conditioned face (stages.py).
 _ACCEPT_FRACTION = {8: 1e-4, 4: 0.0}
 

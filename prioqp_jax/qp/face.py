@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from prioqp_jax.qp.linalg import face_backward, face_forward, face_qr
-from prioqp_jax.qp.pivot import FacePoint, scaled_kkt_error
+from prioqp_jax.qp.pivot import FacePoint, box_kkt_error, scaled_kkt_error
 from prioqp_jax.qp.rows import RowQP
 
 #: QR passes (face changes) at most.
@@ -111,7 +111,7 @@ def box_face_solve(C, d, qt, lo, hi, is_eq, w, fix_hi, fix_lo, tol,
 
     Returns:
         The best :class:`~prioqp_jax.qp.pivot.FacePoint` (``z~``, multipliers, scaled KKT
-        error as :func:`~prioqp_jax.qp.pivot.box_point` computes it).
+        error, :func:`~prioqp_jax.qp.pivot.box_kkt_error`).
 
     For a face of rows ``a`` and fixed variables ``F`` (values ``b_F``), the free variables
     solve ``min 1/2 |z_f|^2 + q~_f'z_f`` s.t. ``C_af z_f = d_a - C_aF b_F``: with
@@ -143,11 +143,7 @@ def box_face_solve(C, d, qt, lo, hi, is_eq, w, fix_hi, fix_lo, tol,
         zhat = -(qt + C.T @ wa)
         mu_hi, mu_lo = jnp.where(fh, zhat - hi, 0.0), jnp.where(fl, lo - zhat, 0.0)
         s = d - C @ zt
-        err = jnp.maximum(jnp.maximum(
-            scaled_kkt_error(s, wa, is_eq),
-            jnp.max(jnp.where(free, jnp.maximum(jnp.maximum(zt - hi, lo - zt), 0.0), 0.0),
-                    initial=0.0)),
-            jnp.max(jnp.maximum(-mu_hi, -mu_lo), initial=0.0))
+        err = box_kkt_error(s, zt, wa, lo, hi, is_eq, free, mu_hi, mu_lo)
         ok = jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(wa))
         pt = FacePoint(zt, wa, jnp.maximum(mu_hi, 0.0), jnp.maximum(mu_lo, 0.0),
                        jnp.where(ok, err, inf))

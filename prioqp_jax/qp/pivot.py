@@ -301,12 +301,17 @@ def box_point(C, d, qt, lo, hi, is_eq, w, fix_hi, fix_lo) -> FacePoint:
     zt = jnp.where(fix_hi, hi, jnp.where(fix_lo, lo, zhat))
     mu_hi = jnp.where(fix_hi, zhat - hi, 0.0)
     mu_lo = jnp.where(fix_lo, lo - zhat, 0.0)
-    err = scaled_kkt_error(d - C @ zt, w, is_eq)
-    free = ~(fix_hi | fix_lo)
+    err = box_kkt_error(d - C @ zt, zt, w, lo, hi, is_eq, ~(fix_hi | fix_lo), mu_hi, mu_lo)
+    return FacePoint(zt, w, jnp.maximum(mu_hi, 0.0), jnp.maximum(mu_lo, 0.0), err)
+
+
+def box_kkt_error(s, zt, w, lo, hi, is_eq, free, mu_hi, mu_lo):
+    """:func:`scaled_kkt_error` of the rows (slacks ``s``), the free variables' bound
+    violations and the negative bound multipliers (``mu_hi, mu_lo (n,)``, signed)."""
+    err = scaled_kkt_error(s, w, is_eq)
     viol = jnp.where(free, jnp.maximum(jnp.maximum(zt - hi, lo - zt), 0.0), 0.0)
     err = jnp.maximum(err, jnp.max(viol, initial=0.0))
-    err = jnp.maximum(err, jnp.max(jnp.maximum(-mu_hi, -mu_lo), initial=0.0))
-    return FacePoint(zt, w, jnp.maximum(mu_hi, 0.0), jnp.maximum(mu_lo, 0.0), err)
+    return jnp.maximum(err, jnp.max(jnp.maximum(-mu_hi, -mu_lo), initial=0.0))
 
 
 def _better(new: FacePoint, old: FacePoint) -> FacePoint:
