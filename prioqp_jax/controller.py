@@ -377,7 +377,7 @@ def prioritized_control(
     K: Array,
     kappa: Array,
     task_mask: Array | None = None,
-    init: QPSolution | None = None,
+    init: QPSolution | tuple[QPSolution, ...] | None = None,
 ) -> ControlOutput:
     """Solve the prioritized CLF-QP at state x and return the control.
 
@@ -390,7 +390,8 @@ def prioritized_control(
         K: (R, M) prioritization matrix, K delta >= 0.
         kappa: scalar slack weight > 0.
         task_mask: optional (M,) 0/1 active tasks.
-        init: optional previous `QPSolution` of the same shape, to warm-start.
+        init: optional previous `QPSolution` of the same shape, to warm-start, or a tuple
+            of them, newest first (`solve_qp`: each face tried in turn).
 
     Returns:
         `ControlOutput` with u (m,), delta (M,), values (M,), status and the QP solution.

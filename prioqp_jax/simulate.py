@@ -2,7 +2,9 @@
 
 One rollout integrates x_{k+1} = x_k + dt (f0(x_k) + f1(x_k) u_k) with u_k from the
 prioritized QP at x_k (explicit Euler, fixed dt), each QP warm-started from the previous
-step's solution. Everything that varies between teams (initial state, task parameters such
+two steps' solutions: the last step's face first, then the one before. (A team at rest
+whose saturated inputs chatter about a goal alternates between two faces from one step to
+the next; with both faces at hand its QP is one factorization instead of a full solve.) Everything that varies between teams (initial state, task parameters such
 as goals, the priority schedule, kappa) lives in a `Scenario` pytree; everything that fixes
 shapes or code (dynamics, dt, step count, solver options) lives in the hashable `SimConfig`.
 `simulate_batch` is `jax.vmap(simulate)` over a batch of scenarios: no Python loop over
@@ -121,12 +123,12 @@ def _control(config: SimConfig, scenario: Scenario, x: Array, t: Array, init=Non
 
 
 def _step(config: SimConfig, scenario: Scenario, carry, k):
-    x, qp_prev = carry
-    out = _control(config, scenario, x, k.astype(x.dtype) * config.dt, qp_prev)
+    x, (qp_prev, qp_before) = carry
+    out = _control(config, scenario, x, k.astype(x.dtype) * config.dt, (qp_prev, qp_before))
     x_next = config.controller.dynamics.step(x, out.u, config.dt)
     bad = (out.status != QPStatus.SOLVED) | ~jnp.all(jnp.isfinite(x_next))
     record = _StepRecord(out.u, out.delta, out.values, out.status, out.qp.iterations, bad)
-    return (x_next, out.qp), record
+    return (x_next, (out.qp, qp_prev)), record
 
 
 def _check_scenario_data(one: Scenario, dtype) -> None:
@@ -237,7 +239,7 @@ def rollout(scenario: Scenario, config: SimConfig) -> Trajectory:
 
     n_blocks = config.num_steps // E
     (x_end, qp_end), (frames, summaries) = jax.lax.scan(
-        block, (x0, qp0), jnp.arange(n_blocks)
+        block, (x0, (qp0, qp0)), jnp.arange(n_blocks)
     )
     t_end = jnp.asarray(config.num_steps * config.dt, x0.dtype)
     last = _control(config, scenario, x_end, t_end, qp_end)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from prioqp_jax import QPSolution, QPStatus, solve_qp
+from prioqp_jax import QPSolution, QPStatus, solve_qp, solve_qp_batch
 from prioqp_jax.qp import cold_start
 from prioqp_jax.qp.problems import (
     QPBatch,
@@ -202,6 +202,33 @@ def test_warm_start_is_exact_and_cheaper():
     # warm start from the exact solution of the same problem: zero or one iteration
     same = warmf(*data, cold)
     assert np.asarray(same.iterations).max() <= 1
+
+
+def test_older_warm_starts_are_tried_in_turn():
+    """``init=(newest, older)``: a problem whose newest face is wrong but whose older one is
+    right (a closed loop alternating between two faces) is solved on the older face without
+    pivoting; every problem's status and point are the cold solve's, whichever candidate
+    holds its face, in solve_qp under vmap and in solve_qp_batch."""
+    rng = np.random.default_rng(4)
+    batch = controller_family(rng, 200, 6, 4)
+    data = list(map(jnp.asarray, batch))
+    cold = _batched()(*data)
+    other = list(data)
+    other[3] = -data[3]  # the rows' right-hand sides reversed: other faces
+    far = _batched()(*other)
+    warmf = jax.jit(jax.vmap(lambda P, q, G, h, A, b, s: solve_qp(P, q, G, h, A, b, init=s)))
+    from_far = warmf(*data, far)
+    for sol in (warmf(*data, (far, cold)), warmf(*data, (cold, far)),
+                solve_qp_batch(*data, init=(far, cold))):
+        assert np.all(np.asarray(sol.status) == QPStatus.SOLVED)
+        np.testing.assert_allclose(sol.z, cold.z, rtol=1e-9, atol=1e-9)
+        assert np.asarray(sol.iterations).max() <= 1
+    moved = np.asarray(from_far.iterations) > 1
+    assert moved.sum() > 100  # the newest face alone needs pivots on most problems
+    with pytest.raises(ValueError, match=r"init\[1\]\.z"):
+        solve_qp_batch(*data, init=(far, far._replace(z=far.z[:, :2])))
+    with pytest.raises(ValueError, match="init"):
+        solve_qp(*[d[0] for d in data], init=())
 
 
 def test_no_recompile_on_new_data():

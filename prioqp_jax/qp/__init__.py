@@ -74,7 +74,8 @@ def _settings(dtype, m, p, n, has_bounds, dense, tol, max_iter, chunk) -> SolveS
 
 
 def solve_qp(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
-             method: str = "active_set", init: QPSolution | None = None,
+             method: str = "active_set",
+             init: QPSolution | tuple[QPSolution, ...] | None = None,
              max_iter: int | None = None, tol: float | None = None) -> QPSolution:
     """Solve one dense convex QP.
 
@@ -98,7 +99,12 @@ def solve_qp(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
             ``"osqp"`` (jaxopt's OSQP, ADMM; moderate accuracy, for comparison).
         init: a previous :class:`QPSolution` of a problem of the same shape: its face (the
             rows and bounds with positive multipliers) is solved first, by one
-            factorization and a certificate; in a closed loop the face rarely changes.
+            factorization and a certificate; in a closed loop the face rarely changes. Or
+            a tuple of such solutions, newest first: each face is tried in turn on the
+            problems whose earlier faces failed, and the first one stays the warm start
+            of the full solver (a closed loop that alternates between two faces, e.g. a
+            saturated input chattering about its goal, passes ``(previous, the one
+            before)``).
         max_iter: iteration cap (static). Default ``3 k + 20`` with ``k = m + p`` (``+ 2n``
             with bounds), 4000 for osqp.
         tol: what ``SOLVED`` promises: ``kkt_residual <= tol`` (every row, bound and KKT
@@ -143,7 +149,8 @@ def solve_qp(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
 
 
 def solve_qp_batch(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
-                   init: QPSolution | None = None, max_iter: int | None = None,
+                   init: QPSolution | tuple[QPSolution, ...] | None = None,
+                   max_iter: int | None = None,
                    tol: float | None = None, chunk: int = DEFAULT_CHUNK) -> QPSolution:
     """Solve ``B`` problems of one shape (every argument of :func:`solve_qp` with a leading
     batch axis ``B``: ``P (B, n)`` or ``(B, n, n)``, ``q (B, n)``, ``G (B, m, n)``, ...).
@@ -153,7 +160,8 @@ def solve_qp_batch(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
     problems, the rare stages on gathered buffers.
 
     Args:
-        init: batched :class:`QPSolution` to warm start from.
+        init: batched :class:`QPSolution` to warm start from, or a tuple of them, newest
+            first (as in :func:`solve_qp`).
         chunk: problems per chunk of the fast path (static).
         Others: as :func:`solve_qp`.
 
@@ -179,10 +187,11 @@ def solve_qp_batch(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
 
 def _forward(P, q, G, h, A, b, lb, ub, init, *, settings: SolveSettings):
     """The batched forward on arrays with a leading batch axis."""
-    sol0 = None if init is None else QPSolution(
-        z=init["z"], y_ineq=init["y_ineq"], y_eq=init["y_eq"], y_lb=init["y_lb"],
-        y_ub=init["y_ub"], status=None, iterations=None, kkt_residual=None)
-    return batched_solve(LaneData(P, q, G, h, A, b, lb, ub), sol0, settings)
+    starts = None if init is None else tuple(
+        QPSolution(z=c["z"], y_ineq=c["y_ineq"], y_eq=c["y_eq"], y_lb=c["y_lb"],
+                   y_ub=c["y_ub"], status=None, iterations=None, kkt_residual=None)
+        for c in init)
+    return batched_solve(LaneData(P, q, G, h, A, b, lb, ub), starts, settings)
 
 
 @partial(jax.jit, static_argnames=("settings",))

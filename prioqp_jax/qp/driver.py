@@ -7,7 +7,8 @@ through its batching rule; a single ``solve_qp`` is a batch of one):
    are read once per stage, while they are in cache) and checks its point on the original
    problem (:mod:`prioqp_jax.qp.certificate`).
 2. *Warm faces* (warm starts only): every problem, batch-wide, no loop
-   (:func:`prioqp_jax.qp.stages.warm_stage`).
+   (:func:`prioqp_jax.qp.stages.warm_stage`); with several warm starts, each older face
+   on the problems whose newer ones failed (gathered, as below).
 3. *Fast path*: principal pivoting, 4. *QR face solves* and 5. the *safeguarded path*,
    each on the problems that need it only, in chunks of ``chunk`` problems (the two rare
    stages: ``QR_CHUNK`` and ``SAFEGUARD_CHUNK``) gathered from the batch
@@ -96,9 +97,10 @@ class _Loop(NamedTuple):
     unbounded: jax.Array  # (B,) bool
 
 
-def batched_solve(data: LaneData, init: QPSolution | None, s: SolveSettings) -> QPSolution:
+def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
+                  s: SolveSettings) -> QPSolution:
     """Solve every problem of ``data`` (each leaf with a leading batch axis ``B``);
-    ``init`` (batched, or None for a cold start) holds the warm start."""
+    ``init`` (batched, or None for a cold start) holds the warm starts, newest first."""
     cfg = s.stages
     B, n = data.q.shape
     m, p = data.G.shape[1], data.A.shape[1]
@@ -111,13 +113,26 @@ def batched_solve(data: LaneData, init: QPSolution | None, s: SolveSettings) -> 
         jnp.full((B,), Stage.FAST, jnp.int32))
     center = jnp.zeros((B, n), dtype)
     if init is not None:
-        y = join_rows(init.y_ineq, init.y_eq, init.y_lb, init.y_ub, bound_rows)
-        zero = jnp.zeros_like(init.y_lb)
-        lanes = lanes._replace(z=init.z, y=y, y_lb=zero if bound_rows else init.y_lb,
-                               y_ub=zero if bound_rows else init.y_ub)
-        # 2. the previous faces, batch-wide
+        def start(c: QPSolution) -> LaneResult:
+            y = join_rows(c.y_ineq, c.y_eq, c.y_lb, c.y_ub, bound_rows)
+            zero = jnp.zeros_like(c.y_lb)
+            return lanes._replace(z=c.z, y=y, y_lb=zero if bound_rows else c.y_lb,
+                                  y_ub=zero if bound_rows else c.y_ub)
+
+        # 2. the previous faces: the newest batch-wide, each older one on the problems
+        # whose newer faces failed (those keep the newest as the fast path's warm start)
+        lanes = start(init[0])
         lanes = for_lanes(jax.vmap(lambda a: warm_stage(*a, cfg=cfg)), (data, center, lanes),
                           lanes, every, chunk)
+
+        def older(data, center, candidate, kept):
+            out = warm_stage(data, center, candidate, cfg=cfg)
+            done = out.stage == Stage.DONE
+            return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), out, kept)
+
+        for c in init[1:]:
+            lanes = for_lanes(jax.vmap(lambda a: older(*a)), (data, center, start(c), lanes),
+                              lanes, lanes.stage != Stage.DONE, chunk)
 
     def stage(lanes, center, fn, code, size):
         """``fn`` on the problems at stage ``code``, in chunks of ``size``."""

@@ -170,21 +170,32 @@ def validate_max_iter(max_iter) -> int:
     return int(max_iter)
 
 
-def validate_init(init, problem: Problem, dtype, batched: bool):
-    """The warm start's multipliers in the solve dtype, with stopped gradients."""
+def validate_init(init, problem: Problem, dtype, batched: bool) -> tuple:
+    """The warm starts' arrays in the solve dtype, with stopped gradients: a tuple of dicts
+    (``z, y_ineq, y_eq, y_lb, y_ub``), one per candidate (``init`` is one
+    :class:`QPSolution` or a non-empty tuple or list of them)."""
+    if isinstance(init, (tuple, list)) and not hasattr(init, "_fields"):
+        if not init:
+            raise ValueError("init must be a QPSolution or a non-empty tuple of them, got ()")
+        return tuple(_one_init(c, problem, dtype, batched, f"init[{i}]")
+                     for i, c in enumerate(init))
+    return (_one_init(init, problem, dtype, batched, "init"),)
+
+
+def _one_init(init, problem: Problem, dtype, batched: bool, name: str) -> dict:
     bs = problem.q.shape[:1] if batched else ()
     n = problem.q.shape[-1]
     m, p = problem.G.shape[-2], problem.A.shape[-2]
     want = dict(z=bs + (n,), y_ineq=bs + (m,), y_eq=bs + (p,), y_lb=bs + (n,),
                 y_ub=bs + (n,))
     out = {}
-    for name, shape in want.items():
-        x = getattr(init, name, None)
+    for field, shape in want.items():
+        x = getattr(init, field, None)
         if x is None:
-            raise ValueError(f"init must be a QPSolution, got {type(init).__name__}")
+            raise ValueError(f"{name} must be a QPSolution, got {type(init).__name__}")
         x = as_dtype(x, dtype)
         if x.shape != shape:
-            raise ValueError(f"init.{name} must have shape {shape} (init must come from a "
-                             f"problem of the same shape), got {x.shape}")
-        out[name] = jax.lax.stop_gradient(x)
+            raise ValueError(f"{name}.{field} must have shape {shape} ({name} must come from "
+                             f"a problem of the same shape), got {x.shape}")
+        out[field] = jax.lax.stop_gradient(x)
     return out
