@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from prioqp_jax.cli import build_parser, main
+from prioqp_jax.cli import build_parser, cpu_device_flags, main
 
 
 def run_cli(*args):
@@ -84,7 +84,7 @@ def test_hexagon_command_writes_json_and_figures(tmp_path):
         ["compare", "--out", "x", "--timing-states", "0"],
     ],
 )
-def test_issue6_options_reject_bad_values_in_one_line(args, capsys):
+def test_hexagon_and_compare_options_reject_bad_values_in_one_line(args, capsys):
     with pytest.raises(SystemExit) as e:
         main(args)
     assert e.value.code == 2
@@ -404,3 +404,17 @@ def test_sizes_that_cannot_fit_are_refused_with_the_estimate(argv, names, tmp_pa
     assert err.startswith("prioqp: error:") and "\n" not in err, err
     assert names in err and "GB of memory" in err and "14.4 GB" in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_montecarlo_gets_one_cpu_device_per_core():
+    """The console script asks XLA for one CPU device per core for `montecarlo` only, keeps
+    the other flags, and leaves a device count the user set (or one core) alone."""
+    argv = ["montecarlo", "--out", "x"]
+    assert cpu_device_flags(argv, {}, 2) == "--xla_force_host_platform_device_count=2"
+    assert cpu_device_flags(argv, {"XLA_FLAGS": "--xla_cpu_foo=1"}, 4) == (
+        "--xla_cpu_foo=1 --xla_force_host_platform_device_count=4")
+    user = {"XLA_FLAGS": "--xla_force_host_platform_device_count=1"}
+    assert cpu_device_flags(argv, user, 2) is None
+    assert cpu_device_flags(argv, {}, 1) is None
+    assert cpu_device_flags(["hexagon", "--out", "x"], {}, 2) is None
+    assert cpu_device_flags([], {}, 2) is None

@@ -56,6 +56,31 @@ def main(argv=None) -> int:
         return 130
 
 
+def cpu_device_flags(argv, environ, cores: int) -> str | None:
+    """The ``XLA_FLAGS`` under which the console script runs ``argv``, or None to leave
+    the environment as it is.
+
+    ``prioqp montecarlo`` shards its teams over the devices, and on a CPU XLA makes one
+    device for the whole machine unless told otherwise; one device per core runs every
+    core's slice as its own program (10,000 teams on 2 cores: 1.8x the rate of one
+    device). Only the console script can ask for that: XLA reads the flag when JAX first
+    uses the CPU, which an importing program has usually done already. A device count
+    already in ``XLA_FLAGS`` is kept; other commands run on one device.
+    """
+    flags = environ.get("XLA_FLAGS", "")
+    if not argv or argv[0] != "montecarlo" or cores < 2 \
+            or "xla_force_host_platform_device_count" in flags:
+        return None
+    return f"{flags} --xla_force_host_platform_device_count={int(cores)}".strip()
+
+
+def _available_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # (not on every platform)
+        return os.cpu_count() or 1
+
+
 def console_main() -> None:
     """The `prioqp` console script: `main`, then exit with its status.
 
@@ -64,6 +89,9 @@ def console_main() -> None:
     interrupt can leave threads behind that crash that shutdown (a segmentation fault
     instead of exit status 130). The result files were already dealt with by then.
     """
+    flags = cpu_device_flags(sys.argv[1:], os.environ, _available_cores())
+    if flags is not None:
+        os.environ["XLA_FLAGS"] = flags
     try:
         code = main()
     except KeyboardInterrupt:  # before main's own handler was reached (e.g. imports)

@@ -160,7 +160,9 @@ def _add_montecarlo(subparsers) -> None:
             "Run N random 6-robot teams (initial positions, goals, priority stacks over the "
             "4 hexagon tasks, kappa, l) in one jitted, vmapped, device-sharded run and write "
             "DIR/montecarlo.json (realizable stacks: goals on a random hexagon) and/or "
-            "DIR/montecarlo_unrealizable.json (independent goals), each with a histogram."
+            "DIR/montecarlo_unrealizable.json (independent goals), each with a histogram. "
+            "On a CPU the `prioqp` script shards the teams over one device per core (unless "
+            "XLA_FLAGS sets --xla_force_host_platform_device_count)."
         ),
     )
     p.add_argument("--teams", type=_positive_int, default=10_000,
