@@ -96,7 +96,11 @@ def test_two_processes_return_what_one_process_returns(tmp_path):
     base = [sys.executable, "-m", "prioqp_jax.cli", "montecarlo", "--teams", "6", "--steps",
             "10", "--dt", "0.05", "--value-functions", "analytic", "--chunk", "6",
             "--no-progress"]
-    env = dict(os.environ)  # (one device per process, compiled as this process compiles)
+    # one device per process (the console script would give each process one per core),
+    # compiled as this process compiles
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "")
+                        + " --xla_force_host_platform_device_count=1").strip()
     port = _free_port()
     procs = [subprocess.Popen(
         base + ["--out", str(tmp_path / f"p{i}"), "--coordinator", f"127.0.0.1:{port}",

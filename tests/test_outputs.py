@@ -88,10 +88,15 @@ def test_ctrl_c_during_the_renames_is_delivered_after_them(tmp_path, monkeypatch
         real_replace(src, dst)
 
     monkeypatch.setattr(os, "replace", replace)
-    with pytest.raises(KeyboardInterrupt):
-        with output_set() as outs:
-            for name in ("a", "b", "c"):
-                outs.write_text(tmp_path / name, name)
+    # Python's own Ctrl-C handler, whatever the test worker had installed
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with output_set() as outs:
+                for name in ("a", "b", "c"):
+                    outs.write_text(tmp_path / name, name)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert [p.read_text() for p in sorted(tmp_path.iterdir())] == ["a", "b", "c"]
 
 
