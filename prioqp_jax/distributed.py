@@ -136,19 +136,19 @@ def sharded_simulator(config: SimConfig, mesh: Mesh, in_axes=0):
 @functools.lru_cache(maxsize=32)
 def _sharded_simulator(config: SimConfig, mesh: Mesh, axes_leaves: tuple, axes_def):
     in_axes = axes_def.unflatten(axes_leaves)
-    split, whole = _shardings(mesh)
-    is_none = lambda a: a is None  # noqa: E731
-    in_shardings = jax.tree_util.tree_map(lambda a: whole if a is None else split, in_axes,
-                                          is_leaf=is_none)
     in_specs = jax.tree_util.tree_map(lambda a: PartitionSpec() if a is None
-                                      else PartitionSpec(AXIS), in_axes, is_leaf=is_none)
+                                      else PartitionSpec(AXIS), in_axes,
+                                      is_leaf=lambda a: a is None)
+    in_shardings = jax.tree_util.tree_map(lambda spec: NamedSharding(mesh, spec), in_specs,
+                                          is_leaf=lambda a: isinstance(a, PartitionSpec))
     # Every device rolls out its own slice of teams as one local program (shard_map): the
     # solver's data-dependent loops ("is any lane of the batch still busy", gathered lanes)
     # then stay on the device instead of being partitioned with a collective per iteration.
     local = jax.shard_map(
         lambda s: jax.vmap(lambda one: rollout(one, config), in_axes=(in_axes,))(s),
         mesh=mesh, in_specs=(in_specs,), out_specs=PartitionSpec(AXIS), check_vma=False)
-    return jax.jit(local, in_shardings=(in_shardings,), out_shardings=split)
+    return jax.jit(local, in_shardings=(in_shardings,),
+                   out_shardings=NamedSharding(mesh, PartitionSpec(AXIS)))
 
 
 def simulate_sharded(scenarios: Scenario, config: SimConfig, devices=None,

@@ -4,9 +4,10 @@ One rollout integrates x_{k+1} = x_k + dt (f0(x_k) + f1(x_k) u_k) with u_k from 
 prioritized QP at x_k (explicit Euler, fixed dt), each QP warm-started from the previous
 two steps' solutions: the last step's face first, then the one before. (A team at rest
 whose saturated inputs chatter about a goal alternates between two faces from one step to
-the next; with both faces at hand its QP is one factorization instead of a full solve.) Everything that varies between teams (initial state, task parameters such
-as goals, the priority schedule, kappa) lives in a `Scenario` pytree; everything that fixes
-shapes or code (dynamics, dt, step count, solver options) lives in the hashable `SimConfig`.
+the next; with both faces at hand its QP is one factorization instead of a full solve.)
+Everything that varies between teams (initial state, task parameters such as goals, the
+priority schedule, kappa) lives in a `Scenario` pytree; everything that fixes shapes or code
+(dynamics, dt, step count, solver options) lives in the hashable `SimConfig`.
 `simulate_batch` is `jax.vmap(simulate)` over a batch of scenarios: no Python loop over
 teams or steps.
 
