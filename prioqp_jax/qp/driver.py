@@ -108,7 +108,6 @@ def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
     bound_rows = cfg.bound_rows
     k = p + m + (2 * n if bound_rows else 0)
     chunk = min(s.chunk, B)
-    every = jnp.ones((B,), bool)
     lanes = jax.vmap(lambda st: empty_result(n, k, dtype, st))(
         jnp.full((B,), Stage.FAST, jnp.int32))
     center = jnp.zeros((B, n), dtype)
@@ -119,20 +118,23 @@ def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
             return lanes._replace(z=c.z, y=y, y_lb=zero if bound_rows else c.y_lb,
                                   y_ub=zero if bound_rows else c.y_ub)
 
-        # 2. the previous faces: the newest batch-wide, each older one on the problems
-        # whose newer faces failed (those keep the newest as the fast path's warm start)
-        lanes = start(init[0])
-        lanes = for_lanes(jax.vmap(lambda a: warm_stage(*a, cfg=cfg)), (data, center, lanes),
-                          lanes, every, chunk)
-
-        def older(data, center, candidate, kept):
+        def attempt(data, center, candidate, kept):
+            """A candidate's face; a lane it does not finish keeps ``kept``."""
             out = warm_stage(data, center, candidate, cfg=cfg)
             done = out.stage == Stage.DONE
             return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), out, kept)
 
-        for c in init[1:]:
-            lanes = for_lanes(jax.vmap(lambda a: older(*a)), (data, center, start(c), lanes),
-                              lanes, lanes.stage != Stage.DONE, chunk)
+        def try_candidate(i, lanes):
+            # 2. the previous faces: the newest batch-wide, each older one on the problems
+            # whose newer faces failed (those keep the newest as the fast path's warm start)
+            todo = (i == 0) | (lanes.stage != Stage.DONE)
+            candidate = jax.tree_util.tree_map(lambda a: a[i], candidates)
+            return for_lanes(jax.vmap(lambda a: attempt(*a)), (data, center, candidate, lanes),
+                             lanes, todo, chunk)
+
+        # (one loop over the candidates, newest first: the warm stage is compiled once)
+        candidates = jax.tree_util.tree_map(lambda *c: jnp.stack(c), *map(start, init))
+        lanes = jax.lax.fori_loop(0, len(init), try_candidate, start(init[0]))
 
     def stage(lanes, center, fn, code, size):
         """``fn`` on the problems at stage ``code``, in chunks of ``size``."""
