@@ -46,7 +46,7 @@ from flax import struct
 from prioqp_jax.controller import ControllerConfig, build_qp
 from prioqp_jax.priority import Levels, check_l, check_levels
 from prioqp_jax.qp import QPSolution, QPStatus, solve_qp
-from prioqp_jax.simulate import SimConfig, Trajectory
+from prioqp_jax.simulate import SimConfig, StepRecord, Trajectory, recorded_rollout
 from prioqp_jax.tasks import Task
 
 Array = jnp.ndarray
@@ -354,36 +354,17 @@ def simulate_baseline(scenario: BaselineScenario, config: SimConfig, scheme: str
     """
     x0 = scenario.x0
     dyn = config.controller.dynamics
-    qp0 = _control(scheme, config, scenario, x0, jnp.zeros((), x0.dtype), None).qp
-    E = config.record_every
+    # the first warm start: all-zero solutions (exactly cold starts) shaped like the QPs
+    shape = jax.eval_shape(
+        lambda: _control(scheme, config, scenario, x0, jnp.zeros((), x0.dtype), None).qp)
+    qp0 = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shape)
 
     def step(carry, k):
         x, prev = carry
         out = _control(scheme, config, scenario, x, k.astype(x.dtype) * config.dt, prev)
         x_next = dyn.step(x, out.u, config.dt)
         bad = (out.status != QPStatus.SOLVED) | ~jnp.all(jnp.isfinite(x_next))
-        return (x_next, out.qp), (out.u, out.delta, out.values, out.status, out.iterations, bad)
+        return (x_next, out.qp), StepRecord(out.u, out.delta, out.values, out.status,
+                                            out.iterations, bad)
 
-    def block(carry, b):
-        x_begin = carry[0]
-        carry, rec = jax.lax.scan(step, carry, b * E + jnp.arange(E))
-        u, d, v, st, it, bad = rec
-        return carry, ((x_begin, u[0], d[0], v[0]), (jnp.max(st), jnp.sum(bad), jnp.max(it)))
-
-    (x_end, qp_end), (frames, summ) = jax.lax.scan(
-        block, (x0, qp0), jnp.arange(config.num_steps // E)
-    )
-    last = _control(scheme, config, scenario, x_end,
-                    jnp.asarray(config.num_steps * config.dt, x0.dtype), qp_end)
-    xs, us, ds, vs = frames
-    st, bad, it = summ
-
-    def app(seq, item):
-        return jnp.concatenate([seq, item[None]])
-
-    return Trajectory(
-        t=jnp.arange(config.num_frames, dtype=x0.dtype) * (E * config.dt),
-        x=app(xs, x_end), u=app(us, last.u), delta=app(ds, last.delta),
-        values=app(vs, last.values), status=app(st, last.status),
-        failed_steps=jnp.sum(bad).astype(jnp.int32), max_iterations=jnp.max(it).astype(jnp.int32),
-    )
+    return recorded_rollout(step, (x0, qp0), config)

@@ -107,7 +107,11 @@ class Trajectory(NamedTuple):
     max_iterations: Array
 
 
-class _StepRecord(NamedTuple):
+class StepRecord(NamedTuple):
+    """What one control step of one team reports to :func:`recorded_rollout`: the input
+    ``u``, the slacks ``delta``, the task ``values``, the QP's ``status`` and
+    ``iterations``, and ``bad`` (the step failed: not ``SOLVED``, or a non-finite state)."""
+
     u: Array
     delta: Array
     values: Array
@@ -128,7 +132,7 @@ def _step(config: SimConfig, scenario: Scenario, carry, k):
     out = _control(config, scenario, x, k.astype(x.dtype) * config.dt, (qp_prev, qp_before))
     x_next = config.controller.dynamics.step(x, out.u, config.dt)
     bad = (out.status != QPStatus.SOLVED) | ~jnp.all(jnp.isfinite(x_next))
-    record = _StepRecord(out.u, out.delta, out.values, out.status, out.qp.iterations, bad)
+    record = StepRecord(out.u, out.delta, out.values, out.status, out.qp.iterations, bad)
     return (x_next, (out.qp, qp_prev)), record
 
 
@@ -228,35 +232,56 @@ def rollout(scenario: Scenario, config: SimConfig) -> Trajectory:
     # controller's QP without solving it: no extra QP at t = 0 in the compiled rollout.
     shape = jax.eval_shape(lambda: _control(config, scenario, x0, zero).qp)
     qp0 = cold_start(shape.z.shape[0], shape.y_ineq.shape[0], shape.y_eq.shape[0], x0.dtype)
-    step = partial(_step, config, scenario)
-    E = config.record_every
+    return recorded_rollout(partial(_step, config, scenario), (x0, (qp0, qp0)), config)
+
+
+def recorded_rollout(step, carry, config: SimConfig) -> Trajectory:
+    """The loop of a closed-loop rollout and its recording, for any control step.
+
+    Args:
+        step: ``step(carry, k) -> (carry, StepRecord)``, one control step at step index
+            ``k`` (time ``k * dt``), ``carry[0]`` the state ``x_k``.
+        carry: the initial carry (``carry[0] = x_0``).
+        config: ``num_steps``, ``record_every`` and ``dt``.
+
+    Returns:
+        :class:`Trajectory`: one frame every ``record_every`` steps and one at the end.
+        A frame's ``u``, ``delta`` and ``values`` are the control at its state, and its
+        ``status`` the worst over the steps it begins (the last frame's: its own control).
+        ``failed_steps`` and ``max_iterations`` count steps ``0 .. num_steps - 1``.
+
+    The control at the final state is the step ``k = num_steps`` of the same loop (its
+    integration is dropped), so the compiled rollout holds one copy of the controller
+    and its QP solver: a blocked scan over ``num_steps // record_every + 1`` blocks whose
+    last block runs only its first step (the other slots are a ``lax.cond``'s empty branch;
+    ``k`` is not batched, so under ``vmap`` the branch is still skipped).
+    """
+    N, E = config.num_steps, config.record_every
+    x0 = carry[0]
+    k_shape = jax.ShapeDtypeStruct((), jnp.arange(1).dtype)
+    empty = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype),
+                                   jax.eval_shape(step, carry, k_shape)[1])
+
+    def some_step(carry, k):
+        return jax.lax.cond(k <= N, step, lambda c, _: (c, empty), carry, k)
 
     def block(carry, b):
+        ks = b * E + jnp.arange(E)
         x_begin = carry[0]
-        carry, rec = jax.lax.scan(step, carry, b * E + jnp.arange(E))
+        carry, rec = jax.lax.scan(some_step, carry, ks)
+        counted = ks < N  # (the last block's first step is the final control only)
         frame = (x_begin, rec.u[0], rec.delta[0], rec.values[0])
-        summary = (jnp.max(rec.status), jnp.sum(rec.bad), jnp.max(rec.iterations))
+        summary = (jnp.where(b < N // E, jnp.max(rec.status), rec.status[0]),
+                   jnp.sum(rec.bad & counted),
+                   jnp.max(jnp.where(counted, rec.iterations, 0)))
         return carry, (frame, summary)
 
-    n_blocks = config.num_steps // E
-    (x_end, qp_end), (frames, summaries) = jax.lax.scan(
-        block, (x0, (qp0, qp0)), jnp.arange(n_blocks)
-    )
-    t_end = jnp.asarray(config.num_steps * config.dt, x0.dtype)
-    last = _control(config, scenario, x_end, t_end, qp_end)
+    _, (frames, summaries) = jax.lax.scan(block, carry, jnp.arange(N // E + 1))
     xs, us, deltas, values = frames
     status, bad, iters = summaries
-
-    def append(seq, item):
-        return jnp.concatenate([seq, item[None]], axis=0)
-
     return Trajectory(
         t=jnp.arange(config.num_frames, dtype=x0.dtype) * (E * config.dt),
-        x=append(xs, x_end),
-        u=append(us, last.u),
-        delta=append(deltas, last.delta),
-        values=append(values, last.values),
-        status=append(status, last.status),
+        x=xs, u=us, delta=deltas, values=values, status=status,
         failed_steps=jnp.sum(bad).astype(jnp.int32),
         max_iterations=jnp.max(iters).astype(jnp.int32),
     )
