@@ -14,7 +14,9 @@ from prioqp_jax.priority import make_schedule
 from prioqp_jax.simulate import (
     Scenario,
     SimConfig,
+    StepRecord,
     batched_leaves,
+    recorded_rollout,
     share_common_leaves,
     simulate,
     simulate_batch,
@@ -165,3 +167,32 @@ def test_integer_states_and_tasks_for_another_team_raise_before_tracing(change, 
     with pytest.raises(ValueError, match=match):
         simulate(change(sc), CONFIG)
     assert compiles("rollout") == before
+
+
+def test_recorded_rollout_frames_and_counts():
+    """The recording contract on a step with known records (no QP): a frame every E steps
+    and one at the end, the last frame from the control at the final state (step N, whose
+    own step is not counted), each status the worst of its block."""
+    N, E = 12, 4
+    config = dataclasses.replace(CONFIG, num_steps=N, record_every=E)
+
+    def step(carry, k):
+        x, calls = carry
+        kf = k.astype(jnp.float64)
+        rec = StepRecord(u=jnp.full((2,), kf), delta=jnp.full((1,), -kf), values=kf[None],
+                         status=(k % 3).astype(jnp.int32), iterations=k.astype(jnp.int32),
+                         bad=(k == 2) | (k == N))
+        return (x + 1.0, calls + 1), rec
+
+    traj = jax.jit(lambda c: recorded_rollout(step, c, config))(
+        (jnp.zeros((1,)), jnp.zeros((), jnp.int32)))
+    frames = np.arange(0, N + 1, E)  # steps 0, 4, 8, 12
+    np.testing.assert_array_equal(traj.x[:, 0], frames)
+    np.testing.assert_array_equal(traj.u[:, 0], frames)
+    np.testing.assert_array_equal(traj.delta[:, 0], -frames)
+    np.testing.assert_array_equal(traj.values[:, 0], frames)
+    np.testing.assert_allclose(traj.t, frames * CONFIG.dt, rtol=1e-15)
+    # worst status of steps 0-3, 4-7, 8-11 (k % 3 reaches 2 in each), then step 12's own
+    np.testing.assert_array_equal(traj.status, [2, 2, 2, N % 3])
+    assert int(traj.failed_steps) == 1  # step 2; step N is the final control only
+    assert int(traj.max_iterations) == N - 1
