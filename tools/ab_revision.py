@@ -16,7 +16,8 @@ times. Writes ``ab_revision.json``.
 as each version builds and runs it; its answers are each version's failed steps and the
 largest difference of the final states. Writes ``ab_revision_montecarlo.json``.
 
-    python tools/ab_revision.py --rev HEAD~1 --workload montecarlo --teams 300 --steps 3000 --rounds 2
+    python tools/ab_revision.py --rev HEAD~1 --workload montecarlo --teams 300 --steps 3000 \
+        --rounds 2
 """
 
 from __future__ import annotations

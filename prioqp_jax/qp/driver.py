@@ -59,7 +59,6 @@ from prioqp_jax.qp.stages import (
     warm_stage,
 )
 
-
 #: Lanes per chunk of the QR face stage and of the safeguarded stage (at most ``chunk``).
 #: They run on few lanes (in a warm-started closed loop: ~10 of 500 teams reach the QR
 #: stage and ~0.4 the safeguarded one per step), and a gathered chunk costs its full width
