@@ -45,7 +45,7 @@ from flax import struct
 
 from prioqp_jax.controller import ControllerConfig, build_qp
 from prioqp_jax.priority import Levels, check_l, check_levels
-from prioqp_jax.qp import QPSolution, QPStatus, solve_qp
+from prioqp_jax.qp import QPSolution, QPStatus, cold_start, solve_qp
 from prioqp_jax.simulate import SimConfig, StepRecord, Trajectory, recorded_rollout
 from prioqp_jax.tasks import Task
 
@@ -340,6 +340,19 @@ def _control(scheme, config: SimConfig, sc: BaselineScenario, x, t, init):
                           sc.kappa, mask, init)
 
 
+def _cold_start(scheme, config: SimConfig, sc: BaselineScenario) -> QPSolution:
+    """The first warm start of a baseline rollout: all-zero solutions (exactly cold starts)
+    shaped like `scheme_control`'s QPs, without solving or tracing one. Every QP of either
+    scheme has the base QP's shape; the lexicographic scheme's L + 1 are stacked."""
+    levels, mask = sc.schedule.at(jnp.zeros((), sc.x0.dtype))
+    qp = jax.eval_shape(lambda: _base_qp(config.controller, sc.x0, sc.tasks, sc.kappa, mask)[0])
+    one = cold_start(qp.q.shape[0], qp.h.shape[0], 0, qp.q.dtype)
+    if scheme != "lexicographic":
+        return one
+    return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (levels.shape[0] + 1,) + a.shape),
+                                  one)
+
+
 @partial(jax.jit, static_argnames=("scheme", "config"))
 def simulate_baseline(scenario: BaselineScenario, config: SimConfig, scheme: str) -> Trajectory:
     """Closed-loop rollout under a baseline scheme; same recording as `simulate.simulate`.
@@ -354,10 +367,7 @@ def simulate_baseline(scenario: BaselineScenario, config: SimConfig, scheme: str
     """
     x0 = scenario.x0
     dyn = config.controller.dynamics
-    # the first warm start: all-zero solutions (exactly cold starts) shaped like the QPs
-    shape = jax.eval_shape(
-        lambda: _control(scheme, config, scenario, x0, jnp.zeros((), x0.dtype), None).qp)
-    qp0 = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), shape)
+    qp0 = _cold_start(scheme, config, scenario)
 
     def step(carry, k):
         x, prev = carry

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 
 from prioqp_jax.dynamics import ControlAffine
-from prioqp_jax.qp import QPSolution, solve_qp
+from prioqp_jax.qp import QPSolution, cold_start, solve_qp
 from prioqp_jax.safety import intersect_boxes
 from prioqp_jax.tasks import Task
 
@@ -368,6 +368,22 @@ def input_bounds(config: ControllerConfig, x: Array):
     if box is not None:
         boxes.append(box(config.dynamics, x))
     return intersect_boxes(boxes)
+
+
+def control_cold_start(
+    config: ControllerConfig,
+    x: Array,
+    tasks: Sequence[Task],
+    K: Array,
+    kappa: Array,
+    task_mask: Array | None = None,
+) -> QPSolution:
+    """An all-zero `QPSolution` shaped like `prioritized_control`'s QP at these arguments:
+    as `init` it is exactly a cold start (`prioqp_jax.qp.cold_start`), e.g. the first carry
+    of a closed loop that warm-starts each step from the last. Only the QP's assembly is
+    traced (for its shape), not its solver."""
+    qp = jax.eval_shape(lambda: build_qp(config, x, tasks, K, kappa, task_mask)[0])
+    return cold_start(qp.q.shape[0], qp.h.shape[0], 0, qp.q.dtype)
 
 
 def prioritized_control(

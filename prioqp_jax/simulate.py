@@ -26,9 +26,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from prioqp_jax.controller import ControllerConfig, check_tasks_at, prioritized_control
+from prioqp_jax.controller import (
+    ControllerConfig,
+    check_tasks_at,
+    control_cold_start,
+    prioritized_control,
+)
 from prioqp_jax.priority import PrioritySchedule
-from prioqp_jax.qp import QPStatus, cold_start
+from prioqp_jax.qp import QPStatus
 
 Array = jnp.ndarray
 
@@ -227,11 +232,9 @@ def rollout(scenario: Scenario, config: SimConfig) -> Trajectory:
     use inside your own ``jit``, ``vmap``, ``grad`` or sharded program. Same arguments and
     result as :func:`simulate`; call :func:`check_scenario` first outside jit."""
     x0 = scenario.x0
-    zero = jnp.zeros((), x0.dtype)
-    # The first warm start is an all-zero solution (exactly a cold start), shaped like the
-    # controller's QP without solving it: no extra QP at t = 0 in the compiled rollout.
-    shape = jax.eval_shape(lambda: _control(config, scenario, x0, zero).qp)
-    qp0 = cold_start(shape.z.shape[0], shape.y_ineq.shape[0], shape.y_eq.shape[0], x0.dtype)
+    # the first warm start: all-zero solutions (exactly a cold start), no QP solved at t = 0
+    K, mask = scenario.schedule.at(jnp.zeros((), x0.dtype))
+    qp0 = control_cold_start(config.controller, x0, scenario.tasks, K, scenario.kappa, mask)
     return recorded_rollout(partial(_step, config, scenario), (x0, (qp0, qp0)), config)
 
 
