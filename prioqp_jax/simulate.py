@@ -262,8 +262,8 @@ def recorded_rollout(step, carry, config: SimConfig) -> Trajectory:
     N, E = config.num_steps, config.record_every
     x0 = carry[0]
     k_shape = jax.ShapeDtypeStruct((), jnp.arange(1).dtype)
-    empty = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype),
-                                   jax.eval_shape(step, carry, k_shape)[1])
+    # (the empty slots' record: zeros, so their status is SOLVED, the least of all)
+    empty = jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(step, carry, k_shape)[1])
 
     def some_step(carry, k):
         return jax.lax.cond(k <= N, step, lambda c, _: (c, empty), carry, k)
@@ -274,8 +274,7 @@ def recorded_rollout(step, carry, config: SimConfig) -> Trajectory:
         carry, rec = jax.lax.scan(some_step, carry, ks)
         counted = ks < N  # (the last block's first step is the final control only)
         frame = (x_begin, rec.u[0], rec.delta[0], rec.values[0])
-        summary = (jnp.where(b < N // E, jnp.max(rec.status), rec.status[0]),
-                   jnp.sum(rec.bad & counted),
+        summary = (jnp.max(rec.status), jnp.sum(rec.bad & counted),
                    jnp.max(jnp.where(counted, rec.iterations, 0)))
         return carry, (frame, summary)
 

@@ -61,7 +61,7 @@ def main():
     batch, axes = build_shared_scenarios(draw, st, idx)
     short = dataclasses.replace(st.sim_config(), num_steps=args.steps,
                                 record_every=args.steps)
-    run = jax.jit(lambda sc: simulate_batch(sc, short, in_axes=axes))
+    run = lambda sc: simulate_batch(sc, short, in_axes=axes)  # noqa: E731 (compiled once)
     phases = []
     for f in range(frames.shape[1] - 1):  # (the last frame ends the horizon)
         sc = batch.replace(x0=jnp.asarray(frames[idx, f]))

@@ -133,7 +133,8 @@ def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
 
         # (one loop over the candidates, newest first: the warm stage is compiled once)
         candidates = jax.tree_util.tree_map(lambda *c: jnp.stack(c), *map(start, init))
-        lanes = jax.lax.fori_loop(0, len(init), try_candidate, start(init[0]))
+        lanes = jax.lax.fori_loop(0, len(init), try_candidate,
+                                  jax.tree_util.tree_map(lambda a: a[0], candidates))
 
     def stage(lanes, center, fn, code, size):
         """``fn`` on the problems at stage ``code``, in chunks of ``size``."""
