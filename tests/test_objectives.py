@@ -57,20 +57,21 @@ def test_gradients_match_finite_differences(problem):
         return final_task_loss(p, scenario, config)
 
     dirs = _directions(params, jax.random.PRNGKey(3))
-    names = list(dirs)
     h = 1e-5
-    # All perturbed rollouts in one vmapped call: one compile for the finite differences.
-    stacked = jax.tree_util.tree_map(
-        lambda p, *d: jnp.stack([p + s * h * di for di in d for s in (1.0, -1.0)]),
-        params, *[dirs[n] for n in names])
-    f_pm = jax.jit(jax.vmap(loss))(stacked)
-    value, grad = jax.jit(jax.value_and_grad(loss))(params)
+    # one compiled program: the perturbed objectives are the values of the same
+    # value_and_grad (a rollout compiles in ~30 s; running it again costs ~0.1 s)
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    value, grad = value_and_grad(params)
     assert np.isfinite(float(value)) and float(value) > 0
 
-    for k, name in enumerate(names):
-        fd = float((f_pm[2 * k] - f_pm[2 * k + 1]) / (2 * h))
+    def moved(direction, s):
+        return float(value_and_grad(jax.tree_util.tree_map(
+            lambda p, d: p + s * h * d, params, direction))[0])
+
+    for name, direction in dirs.items():
+        fd = (moved(direction, 1.0) - moved(direction, -1.0)) / (2 * h)
         ad = sum(float(jnp.vdot(g, d)) for g, d in zip(
-            jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(dirs[name]), strict=True))
+            jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(direction), strict=True))
         assert abs(fd) > 1e-6, f"{name}: the objective does not depend on it ({fd})"
         assert abs(ad - fd) <= 1e-4 * abs(fd), f"{name}: autodiff {ad} vs fd {fd}"
 
