@@ -32,20 +32,25 @@ def _loss_factory(w_z, w_y):
     return loss
 
 
-def _fd(loss, args, i, eps=1e-6):
+def _fd(loss, args, i, eps=1e-6, symmetric=False):
+    """Central differences of ``loss`` in each entry of ``args[i]``; ``symmetric``: a dense
+    P, moved in entries (j, k) and (k, j) together (solve_qp refuses an asymmetric P), which
+    gives the symmetric part of the gradient."""
     x = np.asarray(args[i])
     g = np.zeros_like(x)
     it = np.nditer(x, flags=["multi_index"])
     for _ in it:
         idx = it.multi_index
+        both = symmetric and idx[0] != idx[1]
         xp, xm = x.copy(), x.copy()
-        xp[idx] += eps
-        xm[idx] -= eps
+        for at in ([idx, idx[::-1]] if both else [idx]):
+            xp[at] += eps
+            xm[at] -= eps
         ap = list(args)
         am = list(args)
         ap[i] = jnp.asarray(xp)
         am[i] = jnp.asarray(xm)
-        g[idx] = (float(loss(*ap)) - float(loss(*am))) / (2 * eps)
+        g[idx] = (float(loss(*ap)) - float(loss(*am))) / (2 * eps) / (2 if both else 1)
     return g
 
 
@@ -62,15 +67,15 @@ def test_vjp_matches_finite_differences(dense, p):
     rng = np.random.default_rng(0)
     w_z = jnp.asarray(rng.normal(size=args[1].shape))
     w_y = jnp.asarray(rng.normal(size=args[3].shape))
-    loss = jax.jit(_loss_factory(w_z, w_y))
+    # (not jitted: its solve_qp calls run the program compiled for `sol` above)
+    loss = _loss_factory(w_z, w_y)
     grads = jax.jit(jax.grad(_loss_factory(w_z, w_y), argnums=(0, 1, 2, 3, 4, 5)))(*args)
     for i, name in enumerate("PqGhAb"):
         if args[i].size == 0:
             continue
-        fd = _fd(loss, args, i)
+        # (only the symmetric part of a dense P is meaningful)
+        fd = _fd(loss, args, i, symmetric=name == "P" and dense)
         g = np.asarray(grads[i])
-        if name == "P" and dense:
-            fd = 0.5 * (fd + fd.T)  # only the symmetric part of P is meaningful
         np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6, err_msg=f"d loss / d {name}")
 
 

@@ -4,7 +4,7 @@ XLA compilation is most of the suite's time, and it is spent per distinct progra
 shape, dtype or static option of ``solve_qp`` or of a rollout is a new program). This
 plugin listens to JAX's monitoring events in every pytest process (the xdist workers
 included) and, at the end of the run, prints per test file the seconds of XLA compilation,
-of tracing, the number of compiled programs and the wall time of its tests, and writes the
+of tracing and lowering, the number of compiled programs and the wall time of its tests, and writes the
 same per test to a JSON file::
 
     python -m pytest -p tools.compile_profile [--compile-profile PATH]
@@ -29,11 +29,12 @@ import pytest
 _EVENTS = {
     "/jax/core/compile/backend_compile_duration": "compile_s",
     "/jax/core/compile/jaxpr_trace_duration": "trace_s",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
 }
 _HIT = "/jax/compilation_cache/cache_hits"
 
 
-_FIELDS = ("compile_s", "trace_s", "programs", "cache_hits", "wall_s")
+_FIELDS = ("compile_s", "trace_s", "lower_s", "programs", "cache_hits", "wall_s")
 
 
 class _Recorder:
@@ -42,25 +43,34 @@ class _Recorder:
     def __init__(self):
         self.current = "(collection)"
         self.rows = collections.defaultdict(lambda: dict.fromkeys(_FIELDS, 0))
+        #: per function name: [programs compiled, seconds of compilation]
+        self.functions = collections.defaultdict(lambda: [0, 0.0])
 
-    def on_duration(self, event, duration, **kwargs):
+    def on_duration(self, event, duration, fun_name="", **kwargs):
         key = _EVENTS.get(event)
         if key is not None:
             row = self.rows[self.current]
             row[key] += duration
             if key == "compile_s":
                 row["programs"] += 1
+                entry = self.functions[fun_name]
+                entry[0] += 1
+                entry[1] += duration
 
     def on_event(self, event, **kwargs):
         if event == _HIT:
             self.rows[self.current]["cache_hits"] += 1
 
-    def merge(self, rows):
-        """Add another process's rows (an xdist worker's) to these."""
+    def merge(self, rows, functions):
+        """Add another process's rows and functions (an xdist worker's) to these."""
         for test, row in rows.items():
             mine = self.rows[test]
             for k in _FIELDS:
                 mine[k] += row[k]
+        for name, (count, seconds) in functions.items():
+            entry = self.functions[name]
+            entry[0] += count
+            entry[1] += seconds
 
 
 def pytest_addoption(parser):
@@ -90,15 +100,16 @@ def pytest_sessionfinish(session):
     """On an xdist worker: hand the rows to the controller (``pytest_testnodedown``)."""
     config = session.config
     if hasattr(config, "workeroutput"):
-        config.workeroutput["compile_profile"] = dict(config._compile_profile.rows)
+        recorder = config._compile_profile
+        config.workeroutput["compile_profile"] = (dict(recorder.rows), dict(recorder.functions))
 
 
 @pytest.hookimpl(optionalhook=True)
 def pytest_testnodedown(node, error):
     """On the xdist controller: add a finished worker's rows."""
-    rows = getattr(node, "workeroutput", {}).get("compile_profile")
-    if rows:
-        node.config._compile_profile.merge(rows)
+    output = getattr(node, "workeroutput", {}).get("compile_profile")
+    if output:
+        node.config._compile_profile.merge(*output)
 
 
 def _by_file(rows):
@@ -111,7 +122,8 @@ def _by_file(rows):
 
 
 def _line(row, name):
-    return (f"{row['compile_s']:10.1f} {row['trace_s']:8.1f} {row['programs']:8d}"
+    return (f"{row['compile_s']:10.1f} {row['trace_s']:8.1f} {row['lower_s']:8.1f}"
+            f" {row['programs']:8d}"
             f" {row['cache_hits']:10d} {row['wall_s']:8.1f}  {name}")
 
 
@@ -120,16 +132,21 @@ def pytest_terminal_summary(terminalreporter, config):
         return
     rows = dict(config._compile_profile.rows)
     files = _by_file(rows)
+    functions = dict(sorted(config._compile_profile.functions.items(), key=lambda kv: -kv[1][1]))
     out = Path(config.getoption("--compile-profile")).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
-        json.dump({"tests": rows, "files": files}, f, indent=1)
+        json.dump({"tests": rows, "files": files, "functions": functions}, f, indent=1)
     os.replace(f.name, out)
     tr = terminalreporter
     tr.section("compilation per test file (tools.compile_profile)")
-    tr.write_line(f"{'compile s':>10} {'trace s':>8} {'programs':>8} {'cache hits':>10}"
+    tr.write_line(f"{'compile s':>10} {'trace s':>8} {'lower s':>8} {'programs':>8}"
+                  f" {'cache hits':>10}"
                   f" {'tests s':>8}  file")
     for name, row in files.items():
         tr.write_line(_line(row, name))
     total = {k: sum(row[k] for row in files.values()) for k in _FIELDS}
     tr.write_line(_line(total, f"(all; per test: {out})"))
+    tr.section("compilation per function (the fifteen costliest)")
+    for name, (count, seconds) in list(functions.items())[:15]:
+        tr.write_line(f"{seconds:10.1f} {count:8d}  {name}")
