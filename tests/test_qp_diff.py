@@ -119,11 +119,11 @@ def test_warm_start_gets_no_gradient_and_same_value():
 def test_vmapped_gradient_in_chunks_does_not_depend_on_the_chunking():
     # DEFAULT_CHUNK + 13 problems: the backward under vmap runs in chunks of DEFAULT_CHUNK
     # (the second one padded by repeating the last problem). Each lane's gradient must not
-    # depend on its chunk-mates or the padding: equal to the gradients of the two batches of
-    # one chunk each (no padding). Chain stacks without repeated pairs: with dependent
-    # active rows the multipliers (and so dG) are not unique, and a chunk of 13 lanes is
-    # compiled differently from a padded one of 64: ulp-level differences in z then moved
-    # y by 1.5e-5 on one all-pairs problem, which is no leak.
+    # depend on its chunk-mates or the padding: the same batch rotated by 13 lanes puts
+    # every lane among other chunk-mates (the last 13 in a full first chunk, 13 others in
+    # the padded one, padded with another problem) and must give each lane's gradient
+    # again. Chain stacks without repeated pairs: with dependent active rows the
+    # multipliers (and so dG) are not unique.
     from prioqp_jax.qp.batching import DEFAULT_CHUNK
     from prioqp_jax.qp.problems import controller_family
 
@@ -137,12 +137,11 @@ def test_vmapped_gradient_in_chunks_does_not_depend_on_the_chunking():
         z = jax.vmap(solve_qp)(P, q, G, h, A, b).z
         return jnp.sum(z * jnp.arange(1.0, z.shape[1] + 1.0))
 
-    grad = jax.grad(loss, argnums=(0, 1, 2))
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))  # one program for both orders
     full = grad(q, G, h, P, A, b)
-    parts = [grad(*(x[sl] for x in (q, G, h, P, A, b)))
-             for sl in (slice(0, DEFAULT_CHUNK), slice(DEFAULT_CHUNK, n))]
-    for k, gf in enumerate(full):
+    rotated = grad(*(jnp.roll(x, 13, axis=0) for x in (q, G, h, P, A, b)))
+    for gf, gr in zip(full, rotated, strict=True):
         assert gf.shape[0] == n and np.all(np.isfinite(np.asarray(gf)))
-        expect = np.concatenate([np.asarray(part[k]) for part in parts])
-        np.testing.assert_allclose(np.asarray(gf), expect, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(np.asarray(gf), np.roll(np.asarray(gr), -13, axis=0),
+                                   rtol=1e-12, atol=1e-14)
     assert float(jnp.max(jnp.abs(full[2]))) > 0  # some constraint is active: h matters
