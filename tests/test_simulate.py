@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from compiles import compiles
 
-from prioqp_jax.controller import ControllerConfig, prioritized_control
+from prioqp_jax.controller import ControllerConfig, control_cold_start, prioritized_control
 from prioqp_jax.dynamics import single_integrator_team
 from prioqp_jax.priority import make_schedule
 from prioqp_jax.simulate import (
@@ -51,9 +51,12 @@ CONFIG = SimConfig(
 
 
 def python_loop(sc, config):
-    """The same closed loop written as a plain Python loop over steps."""
+    """The same closed loop written as a plain Python loop over steps (the first step
+    warm-started from an exact cold start, so that every step runs one compiled program)."""
     control = jax.jit(prioritized_control, static_argnums=0)
-    x, qp = sc.x0, None
+    x = sc.x0
+    K, mask = sc.schedule.at(jnp.asarray(0.0))
+    qp = control_cold_start(config.controller, x, sc.tasks, K, sc.kappa, mask)
     xs = [x]
     for k in range(config.num_steps):
         K, mask = sc.schedule.at(jnp.asarray(k * config.dt))
