@@ -4,8 +4,9 @@ XLA compilation is most of the suite's time, and it is spent per distinct progra
 shape, dtype or static option of ``solve_qp`` or of a rollout is a new program). This
 plugin listens to JAX's monitoring events in every pytest process (the xdist workers
 included) and, at the end of the run, prints per test file the seconds of XLA compilation,
-of tracing and lowering, the number of compiled programs and the wall time of its tests, and writes the
-same per test to a JSON file::
+of tracing and of lowering, the number of compiled programs and the wall time of its
+tests, then the compilation seconds per jitted function, and writes the same per test and
+per function to a JSON file::
 
     python -m pytest -p tools.compile_profile [--compile-profile PATH]
 
