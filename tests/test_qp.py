@@ -212,12 +212,13 @@ def test_older_warm_starts_are_tried_in_turn():
     rng = np.random.default_rng(4)
     batch = controller_family(rng, 200, 6, 4)
     data = list(map(jnp.asarray, batch))
-    cold = _batched()(*data)
+    cold_solve = _batched()
+    cold = cold_solve(*data)
     other = list(data)
     other[3] = -data[3]  # the rows' right-hand sides reversed: other faces
-    far = _batched()(*other)
+    far = cold_solve(*other)
     warmf = jax.jit(jax.vmap(lambda P, q, G, h, A, b, s: solve_qp(P, q, G, h, A, b, init=s)))
-    from_far = warmf(*data, far)
+    from_far = warmf(*data, (far, far))  # the newest face alone, in the same program
     for sol in (warmf(*data, (far, cold)), warmf(*data, (cold, far)),
                 solve_qp_batch(*data, init=(far, cold))):
         assert np.all(np.asarray(sol.status) == QPStatus.SOLVED)

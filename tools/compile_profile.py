@@ -12,8 +12,9 @@ per function to a JSON file::
 
 (run from the project root, so that ``tools`` is importable). PATH defaults to
 ``.cache/compile-profile.json``. Programs compiled by a test's subprocesses (the CLI and
-two-process tests) are not seen; programs loaded from the persistent compilation cache are
-counted under ``cache_hits`` rather than compiled.
+two-process tests) are not seen. A program loaded from the persistent compilation cache is
+counted under ``cache_hits`` too, and its loading time (about a third of its compilation
+for a solve_qp program) under ``compile_s``: JAX times the two as one step.
 """
 
 from __future__ import annotations
