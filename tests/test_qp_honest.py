@@ -66,11 +66,12 @@ def test_tiny_norm_rows_are_constraints_not_padding(dtype):
             assert int(sol.status) == QPStatus.SOLVED, (tiny, sol)
             np.testing.assert_allclose(sol.z, [0.5, 1.0], atol=atol)
     # exactly zero rows: padding when h >= 0, infeasible (certified by that row) when h < 0
+    # (eager calls: the program of _all_ways' first solve)
     Gz = G.at[0].set(0.0)
-    sol = _one(P, q, Gz, h.at[0].set(0.0))
+    sol = solve_qp(P, q, Gz, h.at[0].set(0.0))
     assert int(sol.status) == QPStatus.SOLVED
     np.testing.assert_allclose(sol.z, [1.0, 1.0], atol=atol)
-    sol = _one(P, q, Gz, h.at[0].set(-1e-30))
+    sol = solve_qp(P, q, Gz, h.at[0].set(-1e-30))
     assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE
     np.testing.assert_allclose(sol.y_ineq, [1.0, 0.0])
 
