@@ -30,6 +30,7 @@ point (:mod:`prioqp_jax.qp.certificate`).
 from __future__ import annotations
 
 import enum
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -179,6 +180,10 @@ def scaled_problem(data: LaneData, insp: Inspection, center, cfg: Settings) -> S
     return scale(insp.factor, q, C, d, is_eq, data.lb, data.ub, good)
 
 
+# _prepare and _result are jitted: every stage calls them on one problem's shapes, so a
+# solve_qp program traces them once instead of once per stage, and lowers them once per
+# chunk size (XLA inlines the calls: the compiled program's outputs are unchanged).
+@partial(jax.jit, static_argnames=("cfg",))
 def _prepare(data: LaneData, center, cfg: Settings):
     insp = inspect(*data)
     return insp, scaled_problem(data, insp, center, cfg)
@@ -197,6 +202,7 @@ def _to_scaled(sq: ScaledQP, r: LaneResult):
     return w, mu_hi, mu_lo
 
 
+@partial(jax.jit, static_argnames=("cfg",))
 def _result(data: LaneData, insp: Inspection, sq: ScaledQP, zt, w, mu_hi, mu_lo, err,
             iterations, converged, ray, stage, cfg: Settings) -> LaneResult:
     """The :class:`LaneResult` of a stage's scaled point: unscaled, with its certificate.
