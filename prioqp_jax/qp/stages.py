@@ -252,6 +252,11 @@ def _certified(pt, cfg: Settings):
         & jnp.all(jnp.isfinite(pt.w))
 
 
+# The stages are jitted on one problem's shapes (the driver vmaps them over its chunks):
+# a process traces each once per problem shape and settings, whatever the chunk size, for
+# the unbatched and the batched trace of a vmapped solve_qp and for every later program of
+# that shape; only the batching of the traced stage is repeated.
+@partial(jax.jit, static_argnames=("cfg",))
 def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
     """Solve the face of ``prev`` (its positive multipliers and equality rows, its
     variables with a positive bound multiplier) by one Cholesky factorization of the
@@ -284,6 +289,7 @@ def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneR
                                   prev._replace(stage=out.stage))
 
 
+@partial(jax.jit, static_argnames=("cfg",))
 def fast_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
     """Principal pivoting from ``prev``'s face (none: a cold start), then the tableau polish
     (module docstring). Hands on to ``QR`` or ``SAFEGUARD`` what it cannot certify."""
@@ -316,6 +322,7 @@ def fast_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneR
                    jnp.zeros((), bool), stage, cfg)
 
 
+@partial(jax.jit, static_argnames=("cfg",))
 def qr_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
     """The QR face solve from ``prev``'s face (the fast path's): ``DONE`` when certified;
     otherwise ``prev`` goes on to the safeguarded path (a certified Gram-based point of a
@@ -340,6 +347,7 @@ def qr_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneRes
                                   prev._replace(stage=out.stage))
 
 
+@partial(jax.jit, static_argnames=("cfg",))
 def safeguard_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
     """The safeguarded loop from ``prev``'s multipliers, face refinement, Farkas ray:
     always ``DONE`` (converged, infeasible, or out of iterations)."""
