@@ -21,6 +21,8 @@ the problem still needs:
    Farkas ray (:mod:`prioqp_jax.qp.safeguard`); every problem ends here at the latest.
 
 :mod:`prioqp_jax.qp.driver` runs them over a batch, each stage on the problems that need it.
+Each stage is jitted with its :class:`Settings` static, so a process traces it once per
+problem shape, whatever the batch.
 A stage *certifies* a point when its scaled KKT error is within ``FAST_MARGIN * tol``, or
 (``Settings.accept``, float64) when its ``kkt_residual`` in the caller's units is already
 within a small fraction of the caller's tol; the final status is decided on the unscaled
