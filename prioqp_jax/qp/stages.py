@@ -21,8 +21,11 @@ the problem still needs:
    Farkas ray (:mod:`prioqp_jax.qp.safeguard`); every problem ends here at the latest.
 
 :mod:`prioqp_jax.qp.driver` runs them over a batch, each stage on the problems that need it.
-Each stage is jitted with its :class:`Settings` static, so a process traces it once per
-problem shape, whatever the batch.
+Each stage, and the scaling and certificate that every stage shares, is jitted on one
+problem's shapes with its :class:`Settings` static: a process traces it once per problem
+shape and settings, whatever the chunk size, for both traces of a vmapped ``solve_qp``
+(the unbatched one and its batch rule's) and for every later program of that shape; only
+its batching is repeated. XLA inlines the calls, so the compiled program is unchanged.
 A stage *certifies* a point when its scaled KKT error is within ``FAST_MARGIN * tol``, or
 (``Settings.accept``, float64) when its ``kkt_residual`` in the caller's units is already
 within a small fraction of the caller's tol; the final status is decided on the unscaled
@@ -182,9 +185,6 @@ def scaled_problem(data: LaneData, insp: Inspection, center, cfg: Settings) -> S
     return scale(insp.factor, q, C, d, is_eq, data.lb, data.ub, good)
 
 
-# _prepare and _result are jitted: every stage calls them on one problem's shapes, so a
-# solve_qp program traces them once instead of once per stage, and lowers them once per
-# chunk size (XLA inlines the calls: the compiled program's outputs are unchanged).
 @partial(jax.jit, static_argnames=("cfg",))
 def _prepare(data: LaneData, center, cfg: Settings):
     insp = inspect(*data)
@@ -254,10 +254,6 @@ def _certified(pt, cfg: Settings):
         & jnp.all(jnp.isfinite(pt.w))
 
 
-# The stages are jitted on one problem's shapes (the driver vmaps them over its chunks):
-# a process traces each once per problem shape and settings, whatever the chunk size, for
-# the unbatched and the batched trace of a vmapped solve_qp and for every later program of
-# that shape; only the batching of the traced stage is repeated.
 @partial(jax.jit, static_argnames=("cfg",))
 def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
     """Solve the face of ``prev`` (its positive multipliers and equality rows, its
