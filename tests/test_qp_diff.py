@@ -38,9 +38,9 @@ def _fd(loss, args, i, eps=1e-6, symmetric=False):
     gives the symmetric part of the gradient."""
     x = np.asarray(args[i])
     g = np.zeros_like(x)
-    it = np.nditer(x, flags=["multi_index"])
-    for _ in it:
-        idx = it.multi_index
+    for idx in np.ndindex(x.shape):
+        if symmetric and idx[0] > idx[1]:
+            continue  # (the mirror of an entry above the diagonal, filled in below)
         both = symmetric and idx[0] != idx[1]
         xp, xm = x.copy(), x.copy()
         for at in ([idx, idx[::-1]] if both else [idx]):
@@ -51,6 +51,8 @@ def _fd(loss, args, i, eps=1e-6, symmetric=False):
         ap[i] = jnp.asarray(xp)
         am[i] = jnp.asarray(xm)
         g[idx] = (float(loss(*ap)) - float(loss(*am))) / (2 * eps) / (2 if both else 1)
+        if both:
+            g[idx[::-1]] = g[idx]
     return g
 
 
