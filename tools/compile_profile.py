@@ -40,13 +40,19 @@ _FIELDS = ("compile_s", "trace_s", "lower_s", "programs", "cache_hits", "wall_s"
 
 
 class _Recorder:
-    """Seconds of compilation and tracing, programs and cache hits, per test."""
+    """Seconds of compilation, tracing and lowering, programs and cache hits, per test;
+    programs and seconds of compilation per jitted function."""
 
     def __init__(self):
         self.current = "(collection)"
         self.rows = collections.defaultdict(lambda: dict.fromkeys(_FIELDS, 0))
         #: per function name: [programs compiled, seconds of compilation]
         self.functions = collections.defaultdict(lambda: [0, 0.0])
+
+    def _add_function(self, name, count, seconds):
+        entry = self.functions[name]
+        entry[0] += count
+        entry[1] += seconds
 
     def on_duration(self, event, duration, fun_name="", **kwargs):
         key = _EVENTS.get(event)
@@ -55,9 +61,7 @@ class _Recorder:
             row[key] += duration
             if key == "compile_s":
                 row["programs"] += 1
-                entry = self.functions[fun_name]
-                entry[0] += 1
-                entry[1] += duration
+                self._add_function(fun_name, 1, duration)
 
     def on_event(self, event, **kwargs):
         if event == _HIT:
@@ -70,9 +74,7 @@ class _Recorder:
             for k in _FIELDS:
                 mine[k] += row[k]
         for name, (count, seconds) in functions.items():
-            entry = self.functions[name]
-            entry[0] += count
-            entry[1] += seconds
+            self._add_function(name, count, seconds)
 
 
 def pytest_addoption(parser):
