@@ -62,7 +62,13 @@ def default_tol(dtype) -> float:
     return _CERT_TOL[_size(dtype)]
 
 
-def _settings(dtype, m, p, n, has_bounds, dense, tol, max_iter, chunk) -> SolveSettings:
+def solve_settings(dtype, m, p, n, has_bounds, dense, tol=None, max_iter=None,
+                   chunk=DEFAULT_CHUNK) -> SolveSettings:
+    """The static settings ``solve_qp`` and ``solve_qp_batch`` use for a problem of ``n``
+    variables, ``m`` inequality and ``p`` equality rows (``has_bounds``: lb/ub given;
+    ``dense``: a dense ``(n, n)`` Hessian) at ``tol`` and ``max_iter`` (``None``: the
+    defaults). For running the stages of :mod:`prioqp_jax.qp.stages` one by one, as the
+    solver does (``tools/closed_loop_stages.py``)."""
     k = m + p + (2 * n if has_bounds else 0)
     tol = default_tol(dtype) if tol is None else validate_tol(tol, dtype)
     max_iter = 3 * k + 20 if max_iter is None else validate_max_iter(max_iter)
@@ -144,7 +150,7 @@ def solve_qp(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
         tol_o = (1e-6 if _size(dtype) == 8 else 1e-4) if tol is None else validate_tol(tol, dtype)
         it_o = 4000 if max_iter is None else validate_max_iter(max_iter)
         return _solve_osqp(*pb[:8], tol=tol_o, max_iter=it_o, bounds=pb.has_bounds)
-    s = _settings(dtype, m, p, n, pb.has_bounds, pb.P.ndim == 2, tol, max_iter, DEFAULT_CHUNK)
+    s = solve_settings(dtype, m, p, n, pb.has_bounds, pb.P.ndim == 2, tol, max_iter, DEFAULT_CHUNK)
     return _solve_one(*pb[:8], init_arrays, settings=s)
 
 
@@ -180,7 +186,7 @@ def solve_qp_batch(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or int(chunk) < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     init_arrays = None if init is None else validate_init(init, pb, dtype, batched=True)
-    s = _settings(dtype, m, p, n, pb.has_bounds, pb.P.ndim == 3, tol, max_iter,
+    s = solve_settings(dtype, m, p, n, pb.has_bounds, pb.P.ndim == 3, tol, max_iter,
                   min(int(chunk), B))
     return _solve_batch(*pb[:8], init_arrays, settings=s)
 

@@ -1,0 +1,186 @@
+"""Where a warm-started closed-loop step's QP time goes, stage by stage.
+
+``prioqp montecarlo``'s teams (seed 0, default settings) are rolled out to ``--step``; the
+QP of that step is then solved warm-started from the two previous steps' solutions, as the
+closed loop does (``solve_qp_batch(..., init=(newest, older))``), and its stages
+(:mod:`prioqp_jax.qp.stages`) are run one by one on the lanes that reach them: the newest
+face on every lane, the older face on the lanes the newest did not finish, then the fast
+path, the QR face stage and the safeguarded stage, each on its lanes in the driver's
+chunk width (:mod:`prioqp_jax.qp.driver`), one call per stage. Answers first: the
+warm-started solve's statuses, its largest distance to a cold solve, and the
+stage-by-stage point's distance to the solve's. Then, per stage, the lanes it gets and
+finishes, its seconds and their share of the whole warm-started solve's (best of
+``--rounds`` each; the driver's gathers and the solution's assembly are the rest). Writes
+``closed_loop_stages.json``.
+
+    python tools/closed_loop_stages.py --teams 4096 --step 1500
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from prioqp_jax.controller import build_qp, prioritized_control  # noqa: E402
+from prioqp_jax.paper.montecarlo import (  # noqa: E402
+    MonteCarloSettings,
+    build_shared_scenarios,
+    draw_teams,
+)
+from prioqp_jax.qp import QPStatus, solve_qp_batch, solve_settings  # noqa: E402
+from prioqp_jax.qp.batching import chunked  # noqa: E402
+from prioqp_jax.qp.driver import QR_CHUNK, SAFEGUARD_CHUNK  # noqa: E402
+from prioqp_jax.qp.stages import (  # noqa: E402
+    LaneData,
+    Stage,
+    empty_result,
+    fast_stage,
+    qr_stage,
+    safeguard_stage,
+    warm_stage,
+)
+from prioqp_jax.simulate import simulate_batch  # noqa: E402
+
+
+def best_time(fn, *args, rounds):
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(rounds):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--teams", type=int, default=4096, help="teams (one batch)")
+    ap.add_argument("--step", type=int, default=1500, help="the closed-loop step examined")
+    ap.add_argument("--rounds", type=int, default=5, help="timed calls (best is kept)")
+    ap.add_argument("--out", default="results/benchmarks/")
+    args = ap.parse_args()
+    if min(args.teams, args.rounds) < 1 or args.step < 3:
+        raise SystemExit("--teams and --rounds must be positive, --step at least 3")
+    os.makedirs(args.out, exist_ok=True)
+
+    B = args.teams
+    st = MonteCarloSettings(teams=B, chunk=B)
+    if args.step >= st.num_steps:
+        raise SystemExit(f"--step must be below the study's {st.num_steps} steps")
+    draw = draw_teams(st, jax.random.PRNGKey(0))
+    scen, axes = build_shared_scenarios(draw, st, np.arange(B))
+    sim = st.sim_config()
+    ctrl = sim.controller
+    first = args.step - 2
+    x = simulate_batch(scen, dataclasses.replace(sim, num_steps=first, record_every=first),
+                       in_axes=axes).x[:, -1]
+
+    def control(sc, x, k, init):
+        K, mask = sc.schedule.at(k * sim.dt)
+        return prioritized_control(ctrl, x, sc.tasks, K, sc.kappa, mask, init=init)
+
+    def qp_at(sc, x, k):
+        K, mask = sc.schedule.at(k * sim.dt)
+        return build_qp(ctrl, x, sc.tasks, K, sc.kappa, mask)[0]
+
+    move = jax.jit(jax.vmap(lambda x, u: ctrl.dynamics.step(x, u, sim.dt)))
+    cold_control = jax.jit(jax.vmap(lambda sc, x, k: control(sc, x, k, None),
+                                    in_axes=(axes, 0, None)))
+    warm_control = jax.jit(jax.vmap(control, in_axes=(axes, 0, None, 0)))
+    older = cold_control(scen, x, first)
+    x = move(x, older.u)
+    newest = warm_control(scen, x, first + 1, (older.qp, older.qp))
+    x = move(x, newest.u)
+    qp = jax.jit(jax.vmap(qp_at, in_axes=(axes, 0, None)))(scen, x, args.step)
+    init = (newest.qp, older.qp)
+
+    def solve(qp, init):
+        return solve_qp_batch(qp.P, qp.q, qp.G, qp.h, lb=qp.lb, ub=qp.ub, init=init)
+
+    whole = jax.jit(solve)
+    cold = jax.jit(lambda qp: solve_qp_batch(qp.P, qp.q, qp.G, qp.h, lb=qp.lb, ub=qp.ub))
+    sol, ref = whole(qp, init), cold(qp)
+    unsolved = int(jnp.sum(sol.status != QPStatus.SOLVED))
+    dz = float(jnp.max(jnp.abs(sol.z - ref.z)))
+    print(f"answers: {unsolved} of {B} not SOLVED, max |z - z_cold| {dz:.2e}")
+
+    n, m = qp.q.shape[1], qp.G.shape[1]
+    cfg = solve_settings(qp.q.dtype, m, 0, n, True, False).stages
+    data = LaneData(qp.P, qp.q, qp.G, qp.h, jnp.zeros((B, 0, n)), jnp.zeros((B, 0)),
+                    qp.lb, qp.ub)
+    center = jnp.zeros((B, n))
+    blank = jax.vmap(lambda s: empty_result(n, m, qp.q.dtype, s))(
+        jnp.full((B,), Stage.FAST, jnp.int32))
+
+    def start(c):
+        return blank._replace(z=c.z, y=c.y_ineq, y_lb=c.y_lb, y_ub=c.y_ub)
+
+    def run(fn, lanes, prev, width):
+        """``fn`` from ``prev`` on ``lanes`` (indices), in chunks of ``width`` as the driver
+        runs it (``lax.map`` over the chunks, one call): the results and the seconds."""
+        one = jax.vmap(lambda d, c, p: fn(d, c, p, cfg=cfg))
+        f = jax.jit(lambda *a: chunked(one, a, width))
+        sub = jax.tree_util.tree_map(lambda a: a[lanes], (data, center, prev))
+        return f(*sub), best_time(f, *sub, rounds=args.rounds)
+
+    def scatter(lanes, idx, out):
+        return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b), lanes, out)
+
+    every = np.arange(B)
+    chunk = min(solve_settings(qp.q.dtype, m, 0, n, True, False).chunk, B)
+    rows = []
+    t_whole = best_time(whole, qp, init, rounds=args.rounds)
+
+    def record(name, lanes, out, seconds, width):
+        done = int(np.sum(np.asarray(out.stage) == Stage.DONE))
+        rows.append(dict(stage=name, lanes=int(len(lanes)), finished=done, chunk=width,
+                         seconds=seconds, share=seconds / t_whole))
+        print(f"{name:>14}: {len(lanes):6d} lanes, {done:6d} finished, chunks of {width:2d}: "
+              f"{seconds * 1e3:7.2f} ms, {100 * seconds / t_whole:5.1f} % of the whole solve")
+
+    lanes = blank
+    for name, candidate in (("newest face", init[0]), ("older face", init[1])):
+        todo = every if name == "newest face" else every[np.asarray(lanes.stage) != Stage.DONE]
+        if not todo.size:
+            break
+        out, s = run(warm_stage, todo, start(candidate), chunk)
+        record(name, todo, out, s, chunk)
+        # (a lane that no face finishes goes on from the newest face's warm start)
+        kept = np.nonzero((np.asarray(out.stage) == Stage.DONE) | (name == "newest face"))[0]
+        lanes = scatter(lanes, todo[kept], jax.tree_util.tree_map(lambda a, i=kept: a[i], out))
+    for name, fn, code, width in (("fast path", fast_stage, Stage.FAST, chunk),
+                                  ("QR face stage", qr_stage, Stage.QR, min(chunk, QR_CHUNK)),
+                                  ("safeguarded", safeguard_stage, Stage.SAFEGUARD,
+                                   min(chunk, SAFEGUARD_CHUNK))):
+        todo = every[np.asarray(lanes.stage) == code]
+        if todo.size:
+            out, s = run(fn, todo, lanes, width)
+            record(name, todo, out, s, width)
+            lanes = scatter(lanes, todo, out)
+    staged_dz = float(jnp.max(jnp.abs(lanes.z - sol.z)))
+    print(f"stage by stage: {int(np.sum(np.asarray(lanes.stage) != Stage.DONE))} lanes "
+          f"unfinished, max |z - z_whole| {staged_dz:.2e}")
+    print(f"whole warm-started solve: {t_whole * 1e3:.2f} ms, "
+          f"{t_whole * 1e6 / B:.2f} us per team-step")
+    res = dict(teams=B, step=args.step, dt=st.dt, unsolved=unsolved, max_abs_dz_cold=dz,
+               max_abs_dz_staged=staged_dz,
+               whole_seconds=t_whole, stages=rows, devices=[str(d) for d in jax.devices()],
+               load_avg=os.getloadavg())
+    path = os.path.join(args.out, "closed_loop_stages.json")
+    with open(path, "w") as fh:
+        json.dump(res, fh, indent=1)
+    print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()
