@@ -187,7 +187,7 @@ def solve_qp_batch(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
     init_arrays = None if init is None else validate_init(init, pb, dtype, batched=True)
     s = solve_settings(dtype, m, p, n, pb.has_bounds, pb.P.ndim == 3, tol, max_iter,
-                  min(int(chunk), B))
+                       min(int(chunk), B))
     return _solve_batch(*pb[:8], init_arrays, settings=s)
 
 
