@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import io
-import json
 import os
 import re
 import subprocess
@@ -43,6 +42,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import prioqp_jax  # noqa: E402
+from prioqp_jax.outputs import check_output_dir, output_set  # noqa: E402
 from prioqp_jax.qp.problems import controller_family, reference_solve, relative_error  # noqa: E402
 
 _REPO = Path(__file__).resolve().parents[1]
@@ -80,9 +80,8 @@ def alternating_rounds(fns: dict, rounds: int) -> dict:
 
 
 def write_json(res: dict, out: str, name: str) -> None:
-    path = os.path.join(out, name)
-    with open(path, "w") as f:
-        json.dump(res, f, indent=1)
+    with output_set() as outs:
+        path = outs.write_json(check_output_dir(out) / name, res, indent=1)
     print("wrote", path)
 
 
@@ -138,7 +137,10 @@ def main():
     args = ap.parse_args()
     if min(args.batch, args.rounds, args.teams, args.steps) < 1 or not args.dt > 0:
         raise SystemExit("--batch, --teams, --steps, --rounds and --dt must be positive")
-    os.makedirs(args.out, exist_ok=True)
+    try:
+        check_output_dir(args.out)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
     if args.workload == "montecarlo":
         with tempfile.TemporaryDirectory() as tmp:
             res = ab_montecarlo(import_revision(args.rev, tmp), args)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import time
 
@@ -32,6 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from prioqp_jax.controller import build_qp, prioritized_control  # noqa: E402
+from prioqp_jax.outputs import check_output_dir, output_set  # noqa: E402
 from prioqp_jax.paper.montecarlo import (  # noqa: E402
     MonteCarloSettings,
     build_shared_scenarios,
@@ -71,7 +71,10 @@ def main():
     args = ap.parse_args()
     if min(args.teams, args.rounds) < 1 or args.step < 3:
         raise SystemExit("--teams and --rounds must be positive, --step at least 3")
-    os.makedirs(args.out, exist_ok=True)
+    try:
+        out_dir = check_output_dir(args.out)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
 
     B = args.teams
     st = MonteCarloSettings(teams=B, chunk=B)
@@ -115,7 +118,8 @@ def main():
     print(f"answers: {unsolved} of {B} not SOLVED, max |z - z_cold| {dz:.2e}")
 
     n, m = qp.q.shape[1], qp.G.shape[1]
-    cfg = solve_settings(qp.q.dtype, m, 0, n, True, False).stages
+    settings = solve_settings(qp.q.dtype, m, 0, n, True, False)
+    cfg = settings.stages
     data = LaneData(qp.P, qp.q, qp.G, qp.h, jnp.zeros((B, 0, n)), jnp.zeros((B, 0)),
                     qp.lb, qp.ub)
     center = jnp.zeros((B, n))
@@ -137,7 +141,7 @@ def main():
         return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b), lanes, out)
 
     every = np.arange(B)
-    chunk = min(solve_settings(qp.q.dtype, m, 0, n, True, False).chunk, B)
+    chunk = min(settings.chunk, B)
     rows = []
     t_whole = best_time(whole, qp, init, rounds=args.rounds)
 
@@ -148,16 +152,15 @@ def main():
         print(f"{name:>14}: {len(lanes):6d} lanes, {done:6d} finished, chunks of {width:2d}: "
               f"{seconds * 1e3:7.2f} ms, {100 * seconds / t_whole:5.1f} % of the whole solve")
 
-    lanes = blank
-    for name, candidate in (("newest face", init[0]), ("older face", init[1])):
-        todo = every if name == "newest face" else every[np.asarray(lanes.stage) != Stage.DONE]
-        if not todo.size:
-            break
-        out, s = run(warm_stage, todo, start(candidate), chunk)
-        record(name, todo, out, s, chunk)
-        # (a lane that no face finishes goes on from the newest face's warm start)
-        kept = np.nonzero((np.asarray(out.stage) == Stage.DONE) | (name == "newest face"))[0]
-        lanes = scatter(lanes, todo[kept], jax.tree_util.tree_map(lambda a, i=kept: a[i], out))
+    lanes, s = run(warm_stage, every, start(init[0]), chunk)
+    record("newest face", every, lanes, s, chunk)
+    todo = every[np.asarray(lanes.stage) != Stage.DONE]
+    if todo.size:
+        out, s = run(warm_stage, todo, start(init[1]), chunk)
+        record("older face", todo, out, s, chunk)
+        # (a lane that neither face finishes goes on from the newest face's warm start)
+        done = np.nonzero(np.asarray(out.stage) == Stage.DONE)[0]
+        lanes = scatter(lanes, todo[done], jax.tree_util.tree_map(lambda a: a[done], out))
     for name, fn, code, width in (("fast path", fast_stage, Stage.FAST, chunk),
                                   ("QR face stage", qr_stage, Stage.QR, min(chunk, QR_CHUNK)),
                                   ("safeguarded", safeguard_stage, Stage.SAFEGUARD,
@@ -176,9 +179,8 @@ def main():
                max_abs_dz_staged=staged_dz,
                whole_seconds=t_whole, stages=rows, devices=[str(d) for d in jax.devices()],
                load_avg=os.getloadavg())
-    path = os.path.join(args.out, "closed_loop_stages.json")
-    with open(path, "w") as fh:
-        json.dump(res, fh, indent=1)
+    with output_set() as outs:
+        path = outs.write_json(out_dir / "closed_loop_stages.json", res, indent=1)
     print("wrote", path)
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import time
 
@@ -27,6 +26,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from prioqp_jax.outputs import check_output_dir, output_set  # noqa: E402
 from prioqp_jax.paper.montecarlo import (  # noqa: E402
     DEFAULT_STEPS,
     MonteCarloSettings,
@@ -49,7 +49,10 @@ def main():
     if min(args.teams, args.every, args.batch, args.steps, args.rounds) < 1 \
             or args.horizon % args.every:
         raise SystemExit("sizes must be positive and --every must divide --horizon")
-    os.makedirs(args.out, exist_ok=True)
+    try:
+        out_dir = check_output_dir(args.out)
+    except ValueError as err:
+        raise SystemExit(str(err)) from None
 
     st = MonteCarloSettings(teams=args.teams, num_steps=args.horizon, chunk=args.teams)
     draw = draw_teams(st, jax.random.PRNGKey(0))
@@ -79,9 +82,8 @@ def main():
     res = dict(teams=args.teams, batch=args.batch, steps=args.steps, every=args.every,
                dt=st.dt, devices=[str(d) for d in jax.devices()], load_avg=os.getloadavg(),
                phases=phases)
-    path = os.path.join(args.out, "montecarlo_phases.json")
-    with open(path, "w") as fh:
-        json.dump(res, fh, indent=1)
+    with output_set() as outs:
+        path = outs.write_json(out_dir / "montecarlo_phases.json", res, indent=1)
     print("wrote", path)
 
 
