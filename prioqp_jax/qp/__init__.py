@@ -150,7 +150,7 @@ def solve_qp(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
         tol_o = (1e-6 if _size(dtype) == 8 else 1e-4) if tol is None else validate_tol(tol, dtype)
         it_o = 4000 if max_iter is None else validate_max_iter(max_iter)
         return _solve_osqp(*pb[:8], tol=tol_o, max_iter=it_o, bounds=pb.has_bounds)
-    s = solve_settings(dtype, m, p, n, pb.has_bounds, pb.P.ndim == 2, tol, max_iter, DEFAULT_CHUNK)
+    s = solve_settings(dtype, m, p, n, pb.has_bounds, pb.P.ndim == 2, tol, max_iter)
     return _solve_one(*pb[:8], init_arrays, settings=s)
 
 
