@@ -77,9 +77,19 @@ def run_if(pred, fn, default):
     Unlike ``lax.cond`` (which ``vmap`` turns into running both branches for every lane),
     a batched while loop runs its body only if some lane needs it, and keeps ``default`` on
     the others: a rare stage costs nothing on batches that do not need it.
+
+    ``fn``'s body does not depend on the loop's state, so XLA's loop-invariant code motion
+    would compute it before the loop, unconditionally (a batch of four safeguarded problems
+    paid 1.2 ms for a QR face solve that none of them needed). The values ``fn`` closes
+    over therefore enter the body through an optimization barrier together with the loop's
+    predicate, which makes everything computed from them depend on the loop.
     """
+    body_fn, operands = jax.closure_convert(fn)
+
     def body(carry):
-        return jnp.zeros_like(carry[0]), fn()
+        pred, _ = carry
+        args, _ = lax.optimization_barrier((operands, pred))
+        return jnp.zeros_like(pred), body_fn(*args)
 
     return lax.while_loop(lambda carry: carry[0], body, (pred, default))[1]
 
