@@ -79,9 +79,9 @@ def alternating_rounds(fns: dict, rounds: int) -> dict:
     return times
 
 
-def write_json(res: dict, out: str, name: str) -> None:
+def write_json(res: dict, out: Path, name: str) -> None:
     with output_set() as outs:
-        path = outs.write_json(check_output_dir(out) / name, res, indent=1)
+        path = outs.write_json(out / name, res, indent=1)
     print("wrote", path)
 
 
@@ -138,13 +138,13 @@ def main():
     if min(args.batch, args.rounds, args.teams, args.steps) < 1 or not args.dt > 0:
         raise SystemExit("--batch, --teams, --steps, --rounds and --dt must be positive")
     try:
-        check_output_dir(args.out)
+        out_dir = check_output_dir(args.out)
     except ValueError as err:
         raise SystemExit(str(err)) from None
     if args.workload == "montecarlo":
         with tempfile.TemporaryDirectory() as tmp:
             res = ab_montecarlo(import_revision(args.rev, tmp), args)
-        write_json(res, args.out, "ab_revision_montecarlo.json")
+        write_json(res, out_dir, "ab_revision_montecarlo.json")
         return
     with tempfile.TemporaryDirectory() as tmp:
         old = import_revision(args.rev, tmp)
@@ -185,7 +185,7 @@ def main():
     print(f"{args.rev}: {res['qp_per_s']['rev']:,.0f} QP/s, working tree: "
           f"{res['qp_per_s']['tree']:,.0f} QP/s; working tree / {args.rev} time per round: "
           f"median {np.median(ratio):.3f} (range {ratio.min():.3f}-{ratio.max():.3f})")
-    write_json(res, args.out, "ab_revision.json")
+    write_json(res, out_dir, "ab_revision.json")
 
 
 if __name__ == "__main__":

@@ -79,10 +79,10 @@ def run_if(pred, fn, default):
     the others: a rare stage costs nothing on batches that do not need it.
 
     ``fn``'s body does not depend on the loop's state, so XLA's loop-invariant code motion
-    would compute it before the loop, unconditionally (a batch of four safeguarded problems
-    paid 1.2 ms for a QR face solve that none of them needed). The values ``fn`` closes
-    over therefore enter the body through an optimization barrier together with the loop's
-    predicate, which makes everything computed from them depend on the loop.
+    would compute it before the loop, for every batch (the safeguarded stage's QR face
+    solve, say, on every chunk). The values ``fn`` closes over therefore enter the body
+    through an optimization barrier together with the loop's predicate, which makes
+    everything computed from them depend on the loop.
     """
     body_fn, operands = jax.closure_convert(fn)
 
