@@ -1,14 +1,17 @@
 """``run_if`` under ``vmap``: the rare branch stays inside its loop, so a batch whose lanes
 do not need it skips it (XLA's loop-invariant code motion would otherwise compute it before
-the loop, for every batch), and the values are those of the branch or the default."""
+the loop, for every batch), and the values are those of the branch or the default.
+``with_batch_rule``: under ``vmap`` only the batched function is traced, and the declared
+output shapes are checked."""
 
 import re
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
-from prioqp_jax.qp.batching import run_if
+from prioqp_jax.qp.batching import run_if, with_batch_rule
 
 
 def _reachable(calls, start):
@@ -59,3 +62,50 @@ def test_values_are_the_branch_or_the_default():
     out = jax.jit(jax.vmap(_f))(x)
     want = np.where(np.asarray(x[:, :1]) > 10.0, 3.0 * np.cos(np.asarray(x)), np.asarray(x))
     np.testing.assert_allclose(np.asarray(out), want, rtol=0, atol=1e-14)
+
+
+def _counted_rule():
+    """``with_batch_rule(fn, batched_fn, out_shape)`` whose two functions count their traces;
+    ``fn`` is ``2 x + 1`` and ``batched_fn`` the same on a batch (as ``vmap`` would be)."""
+    calls = {"fn": 0, "batched_fn": 0}
+
+    def fn(x):
+        calls["fn"] += 1
+        return {"y": 2.0 * x + 1.0}
+
+    def batched_fn(x):
+        calls["batched_fn"] += 1
+        return {"y": 2.0 * x + 1.0}
+
+    def out_shape(x):
+        return {"y": jax.ShapeDtypeStruct(x.shape, x.dtype)}
+
+    return with_batch_rule(fn, batched_fn, out_shape), calls
+
+
+def test_with_batch_rule_traces_the_single_function_only_where_it_runs_unbatched():
+    f, calls = _counted_rule()
+    x = jnp.arange(6.0).reshape(3, 2)
+    # vmapped (also with an unbatched argument broadcast): the batched function only
+    y = jax.jit(jax.vmap(f))(x)["y"]
+    np.testing.assert_array_equal(y, 2.0 * x + 1.0)
+    assert calls == {"fn": 0, "batched_fn": 1}
+    y = jax.jit(jax.vmap(lambda a, b: f(a + b), in_axes=(0, None)))(x, x[0])["y"]
+    np.testing.assert_array_equal(y, 2.0 * (x + x[0]) + 1.0)
+    assert calls == {"fn": 0, "batched_fn": 2}
+    # a batch axis that is not the first one is moved to the front
+    y = jax.jit(jax.vmap(f, in_axes=1, out_axes=1))(x)["y"]
+    np.testing.assert_array_equal(y, 2.0 * x + 1.0)
+    # unbatched: the single function, under jit and eagerly
+    np.testing.assert_array_equal(jax.jit(f)(x[0])["y"], 2.0 * x[0] + 1.0)
+    np.testing.assert_array_equal(f(x[1])["y"], 2.0 * x[1] + 1.0)
+    assert calls["fn"] == 2 and calls["batched_fn"] == 3
+
+
+def test_with_batch_rule_checks_the_declared_output_shapes():
+    bad = with_batch_rule(lambda x: 2.0 * x, lambda x: 2.0 * x,
+                          lambda x: jax.ShapeDtypeStruct((7,), x.dtype))
+    with pytest.raises(TypeError, match="out_shape"):
+        jax.jit(bad)(jnp.ones(2))
+    with pytest.raises(TypeError, match="out_shape"):
+        jax.vmap(bad)(jnp.ones((3, 2)))

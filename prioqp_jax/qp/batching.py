@@ -15,7 +15,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax import lax
+from jax import lax, tree_util
+from jax.core import ShapedArray
+from jax.extend import core
+from jax.interpreters import batching as jax_batching
+from jax.interpreters import mlir
 
 __all__ = ["DEFAULT_CHUNK", "chunked", "chunked_vmap", "for_lanes", "run_if", "with_batch_rule"]
 
@@ -45,30 +49,69 @@ def chunked(batched_fn, args, chunk):
     return jax.tree_util.tree_map(lambda x: x.reshape((nch * chunk,) + x.shape[2:])[:B], out)
 
 
-def with_batch_rule(fn, batched_fn):
+def with_batch_rule(fn, batched_fn, out_shape):
     """``fn`` (one problem) whose ``vmap`` calls ``batched_fn`` instead.
 
-    A ``jax.custom_batching.custom_vmap`` rule: unbatched arguments are broadcast to the
-    batch, ``batched_fn`` maps the leading batch axis of every argument, and every output is
-    batched. Reverse-mode differentiation through the result is not supported (it is used
-    where a ``custom_vjp`` defines the derivative).
+    Under ``vmap`` unbatched arguments are broadcast to the batch, ``batched_fn`` maps the
+    leading batch axis of every argument, and every output is batched. ``fn`` itself is
+    traced only where the call is lowered unbatched, so a vmapped solver is traced once, at
+    the batch's shapes (``jax.custom_batching.custom_vmap`` traces ``fn`` at every call,
+    vmapped or not: under ``vmap(solve_qp)`` a second trace of the whole solver, on a batch
+    of one). It is a primitive whose abstract evaluation is ``out_shape``:
+    a function of the arguments that returns the output pytree of
+    ``jax.ShapeDtypeStruct`` (checked against ``fn``'s outputs where ``fn`` is traced).
+    Reverse-mode differentiation through the result is not supported (it is used where a
+    ``custom_vjp`` defines the derivative).
     """
-    f = jax.custom_batching.custom_vmap(fn)
+    def call(*args):
+        flat, in_tree = tree_util.tree_flatten(args)
+        out_avals, out_tree = tree_util.tree_flatten(out_shape(*args))
+        avals = tuple(ShapedArray(a.shape, a.dtype) for a in out_avals)
+        outs = _batch_rule_p.bind(*flat, fn=fn, batched_fn=batched_fn, in_tree=in_tree,
+                                  out_tree=out_tree, out_avals=avals)
+        return tree_util.tree_unflatten(out_tree, outs)
 
-    @f.def_vmap
-    def _rule(axis_size, in_batched, *args):
-        args = jax.tree_util.tree_map(
-            lambda x, bat: x if bat else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
-            args, tuple(in_batched))
-        out = batched_fn(*args)
-        return out, jax.tree_util.tree_map(lambda _: True, out)
-
-    return f
+    return call
 
 
-def chunked_vmap(fn, chunk: int = DEFAULT_CHUNK):
-    """``fn`` (one problem) whose ``vmap`` runs in chunks of ``chunk`` lanes (:func:`chunked`)."""
-    return with_batch_rule(fn, lambda *args: chunked(jax.vmap(fn), args, chunk))
+def _flat_call(fn, flat, in_tree, out_tree, out_avals):
+    """``fn`` on flat arguments, its outputs flattened and checked against ``out_avals``."""
+    leaves, tree = tree_util.tree_flatten(fn(*tree_util.tree_unflatten(in_tree, flat)))
+    got = tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves)
+    if tree != out_tree or got != tuple((a.shape, a.dtype) for a in out_avals):
+        raise TypeError(f"with_batch_rule: {fn} returned {tree} {got}, its out_shape "
+                        f"declared {out_tree} {[(a.shape, a.dtype) for a in out_avals]}")
+    return leaves
+
+
+def _impl(*flat, fn, batched_fn, in_tree, out_tree, out_avals):
+    del batched_fn
+    return _flat_call(fn, flat, in_tree, out_tree, out_avals)
+
+
+def _batch(flat, dims, *, fn, batched_fn, in_tree, out_tree, out_avals):
+    del fn
+    size = next(x.shape[d] for x, d in zip(flat, dims, strict=True) if d is not None)
+    flat = [jnp.broadcast_to(x, (size,) + x.shape) if d is None else jnp.moveaxis(x, d, 0)
+            for x, d in zip(flat, dims, strict=True)]
+    batched_avals = tuple(ShapedArray((size,) + a.shape, a.dtype) for a in out_avals)
+    outs = _flat_call(batched_fn, flat, in_tree, out_tree, batched_avals)
+    return outs, [0] * len(outs)
+
+
+_batch_rule_p = core.Primitive("with_batch_rule")
+_batch_rule_p.multiple_results = True
+_batch_rule_p.def_impl(_impl)
+_batch_rule_p.def_abstract_eval(lambda *avals, out_avals, **params: out_avals)
+jax_batching.primitive_batchers[_batch_rule_p] = _batch
+mlir.register_lowering(
+    _batch_rule_p, mlir.lower_fun(_impl, multiple_results=True))
+
+
+def chunked_vmap(fn, out_shape, chunk: int = DEFAULT_CHUNK):
+    """``fn`` (one problem) whose ``vmap`` runs in chunks of ``chunk`` lanes (:func:`chunked`);
+    ``out_shape`` as in :func:`with_batch_rule`."""
+    return with_batch_rule(fn, lambda *args: chunked(jax.vmap(fn), args, chunk), out_shape)
 
 
 def run_if(pred, fn, default):

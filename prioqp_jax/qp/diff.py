@@ -137,7 +137,11 @@ def differentiable(forward, *, eps, act_tol=0.0, batched=False, bounds=False):
         def vjp(*args):
             return chunked(jax.vmap(one), args, DEFAULT_CHUNK)
     else:
-        vjp = chunked_vmap(vjp)
+        def cotangent_shapes(P, q, G, h, A, b, *_):
+            return tuple(jax.ShapeDtypeStruct(jnp.shape(x), q.dtype)
+                         for x in (P, q, G, h, A, b, q, q))
+
+        vjp = chunked_vmap(vjp, cotangent_shapes)
 
     @jax.custom_vjp
     def solve(P, q, G, h, A, b, lb, ub, init):
