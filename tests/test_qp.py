@@ -1,5 +1,6 @@
 """solve_qp (active set) against DAQP/quadprog, statuses, validation, jit/vmap/loop agreement."""
 
+import functools
 from pathlib import Path
 
 import jax
@@ -18,8 +19,11 @@ from prioqp_jax.qp.problems import (
 )
 
 
-def _batched(fn=solve_qp, **kw):
-    return jax.jit(jax.vmap(lambda P, q, G, h, A, b: fn(P, q, G, h, A, b, **kw)))
+@functools.cache
+def _batched(fn=solve_qp):
+    """``jit(vmap(fn))`` on ``(P, q, G, h, A, b)``, one jitted function per ``fn`` (so that
+    tests of one shape share its compiled program)."""
+    return jax.jit(jax.vmap(lambda P, q, G, h, A, b: fn(P, q, G, h, A, b)))
 
 
 def _check_against_reference(batch, sol, solver="daqp", tol=1e-8, max_cert=0.015,

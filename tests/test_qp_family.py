@@ -67,8 +67,9 @@ def _base(seed=0, n=6, m=5):
 
 def test_zero_rows_are_harmless():
     P, q, G, h = _base()
-    Gp = np.vstack([G, np.zeros((4, 6))])
-    hp = np.concatenate([h, [0.0, 0.0, 1.0, 3.0]])
+    # (10 rows: the shape of test_duplicate_rows, whose program it shares)
+    Gp = np.vstack([G, np.zeros((5, 6))])
+    hp = np.concatenate([h, [0.0, 0.0, 1.0, 3.0, 0.5]])
     a, b = _one(P, q, G, h), _one(P, q, Gp, hp)
     assert int(b.status) == QPStatus.SOLVED
     np.testing.assert_allclose(b.z, a.z, atol=1e-12)

@@ -141,10 +141,11 @@ def _check_farkas(G, h, y, A=None, b=None, y_eq=None, lb=None, ub=None, y_lb=Non
 @pytest.mark.parametrize("dtype", [F32, F64])
 @pytest.mark.slow
 def test_infeasible_problems_are_primal_infeasible_with_a_certificate(dtype):
-    # z <= 1 and -z <= -1.01
-    G = jnp.array([[1.0], [-1.0]], dtype)
+    # z1 <= 1 and -z1 <= -1.01 (z2 free: the shapes of _box_problem, whose programs the
+    # other tests of this file compile)
+    G = jnp.array([[1.0, 0.0], [-1.0, 0.0]], dtype)
     h = jnp.array([1.0, -1.01], dtype)
-    for sol in _all_ways(jnp.ones(1, dtype), jnp.zeros(1, dtype), G, h):
+    for sol in _all_ways(jnp.ones(2, dtype), jnp.zeros(2, dtype), G, h):
         assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE, sol
         _check_farkas(G, h, sol.y_ineq)
     # bounds that cross, and rows against bounds
