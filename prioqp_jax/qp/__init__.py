@@ -219,12 +219,8 @@ def _solve_one(P, q, G, h, A, b, lb, ub, init, *, settings: SolveSettings):
         return _forward(P, q, G, h, A, b, lb, ub, init, settings=settings)
 
     def shapes(P, q, G, h, A, b, lb, ub, init):
-        def array(*shape, dtype=q.dtype):
-            return jax.ShapeDtypeStruct(shape, dtype)
-        n, m, p = q.shape[0], h.shape[0], b.shape[0]
-        return QPSolution(z=array(n), y_ineq=array(m), y_eq=array(p), y_lb=array(n),
-                          y_ub=array(n), status=array(dtype=jnp.int32),
-                          iterations=array(dtype=jnp.int32), kkt_residual=array())
+        # the solution's shapes and dtypes, as cold_start lays them out
+        return jax.eval_shape(partial(cold_start, q.shape[0], h.shape[0], b.shape[0], q.dtype))
 
     # Under vmap the batch rule runs the batched driver on the whole batch instead of one
     # problem at a time.
