@@ -72,7 +72,8 @@ def quadprog_solve(P, G, h):
     return sol[0]
 
 
-@pytest.mark.parametrize("speed_limit", [None, 0.5])
+# (with a speed limit: the full suite; test_qp_honest checks limited controls in the edit loop)
+@pytest.mark.parametrize("speed_limit", [None, pytest.param(0.5, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("levels", [[[1, 2, 3], [0]], [[0], [1, 2, 3]], [[0], [1], [2, 3]]])
 def test_control_solves_the_qp(levels, speed_limit):
     rng = np.random.default_rng(3)

@@ -209,7 +209,9 @@ def _header_span(blob):
     return start, start + len(text)
 
 
-@pytest.mark.parametrize("name", PRETRAINED)
+# (go-to-goal, the largest file, in the full suite only: the format is the same for all)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n == "go-to-goal"
+                                  else n for n in PRETRAINED])
 def test_every_bit_flip_raises_or_loads_identical_J_and_q(name):
     """Every bit of the header and of the msgpack framing around it, and a random sample of
     the payload's bits: flipped one at a time, the file raises ValueError or loads with

@@ -52,7 +52,8 @@ def test_controller_family_small_vs_daqp(N, M, speed, tol, flag, rfail):
     _check_against_reference(batch, sol, tol=tol, max_flagged=flag, max_ref_failed=rfail)
 
 
-@pytest.mark.parametrize("diagonal", [True, False])
+# (the dense Hessian in the full suite; test_qp_pivot checks one against vmap and quadprog)
+@pytest.mark.parametrize("diagonal", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_dense_vs_quadprog(diagonal):
     rng = np.random.default_rng(1 + diagonal)
     batch = dense_family(rng, 300, 8, 12, p=2, diagonal=diagonal)

@@ -12,6 +12,9 @@ from prioqp_jax.qp import default_tol, solve_qp_batch
 from prioqp_jax.qp.problems import dense_family, reference_solve
 
 F32, F64 = jnp.float32, jnp.float64
+#: Both dtypes; float32 in the full suite only (``-m "not slow"`` checks each property in
+#: float64, the dtype of the paper's experiments, and float32 once per run of everything).
+DTYPES = [pytest.param(F32, marks=pytest.mark.slow, id="float32"), pytest.param(F64, id="float64")]
 _one = jax.jit(solve_qp)
 _vm = jax.jit(jax.vmap(solve_qp))
 
@@ -56,7 +59,7 @@ def test_loose_rows_and_bounds_do_not_change_the_answer(dtype):
         np.testing.assert_allclose(sol.y_ub, [0.5, 0.0], atol=atol)
 
 
-@pytest.mark.parametrize("dtype", [F32, F64])
+@pytest.mark.parametrize("dtype", DTYPES)
 def test_tiny_norm_rows_are_constraints_not_padding(dtype):
     atol = 1e-5 if dtype == F32 else 1e-12
     P, q, G, h = _box_problem(dtype, 10.0)
@@ -317,7 +320,7 @@ def _hexagon_f(dtype):
     return tasks, x
 
 
-@pytest.mark.parametrize("dtype", [F32, F64])
+@pytest.mark.parametrize("dtype", DTYPES)
 def test_an_inactive_speed_limit_leaves_the_control_unchanged(dtype):
     """A speed limit far above the demanded speeds is inactive: u is the unlimited u,
     SOLVED, at every magnitude up to the dtype's largest (once read as scale, it gave u = 0
@@ -341,7 +344,7 @@ def test_an_inactive_speed_limit_leaves_the_control_unchanged(dtype):
         np.testing.assert_allclose(out.u, free.u, rtol=rtol, atol=rtol * speed, err_msg=str(limit))
 
 
-@pytest.mark.parametrize("dtype", [F32, F64])
+@pytest.mark.parametrize("dtype", DTYPES)
 def test_an_arena_smaller_than_the_team_is_primal_infeasible(dtype):
     """Hard arena rows no admissible input can satisfy (robots 2 units outside a 0.2-wide
     arena, speed limit 0.5): PRIMAL_INFEASIBLE with a Farkas certificate, never SOLVED or

@@ -170,6 +170,7 @@ def test_a_bad_file_gets_one_line_naming_the_key_and_exit_2(tmp_path, capsys, mo
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_run_writes_the_result_set_and_the_phases_are_the_switch_states(tmp_path):
     path = _write(tmp_path, TRIANGLE)
     assert main(["run", str(path), "--out", str(tmp_path / "out"), "--animate",
