@@ -12,8 +12,8 @@ from prioqp_jax.qp import default_tol, solve_qp_batch
 from prioqp_jax.qp.problems import dense_family, reference_solve
 
 F32, F64 = jnp.float32, jnp.float64
-#: Both dtypes; float32 in the full suite only (``-m "not slow"`` checks each property in
-#: float64, the dtype of the paper's experiments, and float32 once per run of everything).
+#: Both dtypes, float32 marked slow: the edit-test loop (``-m "not slow"``) checks these
+#: properties in float64, the dtype of the paper's experiments; the full suite in both.
 DTYPES = [pytest.param(F32, marks=pytest.mark.slow, id="float32"), pytest.param(F64, id="float64")]
 _one = jax.jit(solve_qp)
 _vm = jax.jit(jax.vmap(solve_qp))
