@@ -1,6 +1,5 @@
 """solve_qp (active set) against DAQP/quadprog, statuses, validation, jit/vmap/loop agreement."""
 
-import functools
 from pathlib import Path
 
 import jax
@@ -18,12 +17,9 @@ from prioqp_jax.qp.problems import (
     reference_solve,
 )
 
-
-@functools.cache
-def _batched(fn=solve_qp):
-    """``jit(vmap(fn))`` on ``(P, q, G, h, A, b)``, one jitted function per ``fn`` (so that
-    tests of one shape share its compiled program)."""
-    return jax.jit(jax.vmap(lambda P, q, G, h, A, b: fn(P, q, G, h, A, b)))
+#: ``jit(vmap(solve_qp))`` on ``(P, q, G, h, A, b)``: one jitted function, so that tests of
+#: one shape share its compiled program.
+_vm = jax.jit(jax.vmap(solve_qp))
 
 
 def _check_against_reference(batch, sol, solver="daqp", tol=1e-8, max_cert=0.015,
@@ -48,7 +44,7 @@ def _check_against_reference(batch, sol, solver="daqp", tol=1e-8, max_cert=0.015
 def test_controller_family_small_vs_daqp(N, M, speed, tol, flag, rfail):
     rng = np.random.default_rng(N * 100 + M + speed)
     batch = controller_family(rng, 300, N, M, speed_limits=speed)
-    sol = _batched()(*map(jnp.asarray, batch))
+    sol = _vm(*map(jnp.asarray, batch))
     _check_against_reference(batch, sol, tol=tol, max_flagged=flag, max_ref_failed=rfail)
 
 
@@ -57,7 +53,7 @@ def test_controller_family_small_vs_daqp(N, M, speed, tol, flag, rfail):
 def test_dense_vs_quadprog(diagonal):
     rng = np.random.default_rng(1 + diagonal)
     batch = dense_family(rng, 300, 8, 12, p=2, diagonal=diagonal)
-    sol = _batched()(*map(jnp.asarray, batch))
+    sol = _vm(*map(jnp.asarray, batch))
     _check_against_reference(batch, sol, solver="quadprog", max_flagged=0.01)
 
 
@@ -126,7 +122,7 @@ def test_primal_infeasible_detected():
 def test_random_infeasible_agrees_with_daqp():
     rng = np.random.default_rng(11)
     batch = dense_family(rng, 400, 6, 10, diagonal=True, feasible=False)
-    sol = _batched()(*map(jnp.asarray, batch))
+    sol = _vm(*map(jnp.asarray, batch))
     st = np.asarray(sol.status)
     n_inf = n_detected = 0
     for k in range(400):
@@ -180,7 +176,7 @@ def test_loop_vmap_jit_agree():
     batch = controller_family(rng, 4, 3, 3)
     data = list(map(jnp.asarray, batch))
     vm = jax.vmap(solve_qp)(*data)
-    jt = _batched()(*data)
+    jt = _vm(*data)
     one_fn = jax.jit(solve_qp)
     for k in range(4):
         one = one_fn(*[x[k] for x in data])
@@ -193,14 +189,13 @@ def test_warm_start_is_exact_and_cheaper():
     rng = np.random.default_rng(4)
     batch = controller_family(rng, 200, 6, 4)
     data = list(map(jnp.asarray, batch))
-    f = _batched()
-    cold = f(*data)
+    cold = _vm(*data)
     # a nearby problem: perturbed right-hand side
     data2 = list(data)
     data2[3] = data[3] + 1e-3 * jnp.asarray(rng.normal(size=batch.h.shape)) * (data[3] != 0)
     warmf = jax.jit(jax.vmap(lambda P, q, G, h, A, b, s: solve_qp(P, q, G, h, A, b, init=s)))
     warm = warmf(*data2, cold)
-    cold2 = f(*data2)
+    cold2 = _vm(*data2)
     assert np.all(np.asarray(warm.status) == 0)
     np.testing.assert_allclose(warm.z, cold2.z, rtol=1e-9, atol=1e-9)
     assert np.asarray(warm.iterations).mean() < np.asarray(cold2.iterations).mean()
@@ -217,11 +212,10 @@ def test_older_warm_starts_are_tried_in_turn():
     rng = np.random.default_rng(4)
     batch = controller_family(rng, 200, 6, 4)
     data = list(map(jnp.asarray, batch))
-    cold_solve = _batched()
-    cold = cold_solve(*data)
+    cold = _vm(*data)
     other = list(data)
     other[3] = -data[3]  # the rows' right-hand sides reversed: other faces
-    far = cold_solve(*other)
+    far = _vm(*other)
     warmf = jax.jit(jax.vmap(lambda P, q, G, h, A, b, s: solve_qp(P, q, G, h, A, b, init=s)))
     from_far = warmf(*data, (far, far))  # the newest face alone, in the same program
     for sol in (warmf(*data, (far, cold)), warmf(*data, (cold, far)),

@@ -138,6 +138,7 @@ def differentiable(forward, *, eps, act_tol=0.0, batched=False, bounds=False):
             return chunked(jax.vmap(one), args, DEFAULT_CHUNK)
     else:
         def cotangent_shapes(P, q, G, h, A, b, *_):
+            # those of P, q, G, h, A, b, lb, ub (the bounds have q's shape)
             return tuple(jax.ShapeDtypeStruct(jnp.shape(x), q.dtype)
                          for x in (P, q, G, h, A, b, q, q))
 
