@@ -107,7 +107,7 @@ def box_face_solve(C, d, qt, lo, hi, is_eq, w, fix_hi, fix_lo, tol,
         C: ``(k, n)`` scaled rows. d: ``(k,)``. qt: ``(n,)``. lo, hi: ``(n,)`` scaled bounds
             (``-inf`` / ``+inf``: none). is_eq: ``(k,)`` bool. w: ``(k,)`` multipliers of the
             starting face; fix_hi, fix_lo: ``(n,)`` bool, its variables at a bound.
-        tol: scaled KKT tolerance. passes: QRs at most (static).
+        tol: scaled KKT tolerance. passes: QRs at most (an int, or a traced int scalar).
 
     Returns:
         The best :class:`~prioqp_jax.qp.pivot.FacePoint` (``z~``, multipliers, scaled KKT

@@ -43,7 +43,7 @@ import jax.numpy as jnp
 
 from prioqp_jax.qp.batching import run_if
 from prioqp_jax.qp.certificate import farkas_certificate, kkt_residual
-from prioqp_jax.qp.face import box_face_solve, face_solve, low_precision
+from prioqp_jax.qp.face import FACE_PASSES, box_face_solve, face_solve, low_precision
 from prioqp_jax.qp.linalg import cho_solve, cholesky, masked_face_matrix
 from prioqp_jax.qp.pivot import box_point, principal_pivoting, reduced_dual, tableau_polish
 from prioqp_jax.qp.rows import join_multipliers, row_view, split_multipliers
@@ -67,6 +67,13 @@ FAST_MARGIN = 5.0
 #: paper family (priority rows with l ~ 1e-6..1e-3) the Gram-based point is then off by up
 #: to 4e-3 in z although its scaled KKT error is ~1e-7.
 ILL_CONDITIONED_FACE = 100.0
+#: QR passes (face changes) for such a face when the fast path certified its point (the
+#: point stays the answer if the QR does not certify one of its own). A face of dependent
+#: rows (many priority rows active at once) can take all ``FACE_PASSES`` without reaching
+#: the tolerance, at ~1 ms a pass with 80 rows over 208 variables. On 2,000 float32
+#: problems of the controller family with l in [1e-6, 0.5], 4 passes bring every point
+#: within 1e-4 of DAQP's, as 8 do; 2 or 3 leave two of them 1e-3 away.
+CERTIFIED_FACE_PASSES = 4
 
 
 class Stage(enum.IntEnum):
@@ -266,7 +273,7 @@ def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneR
     k = w0.shape[0]
     if cfg.box:
         fix_hi, fix_lo = mh0 > 0, ml0 > 0
-        M, cF = reduced_dual(sq.H, sq.c, sq.C, sq.qt, sq.lo, sq.hi, fix_hi, fix_lo, cfg.eps)
+        M, cF = reduced_dual(sq.c, sq.C, sq.qt, sq.lo, sq.hi, fix_hi, fix_lo, cfg.eps)
         M = M - cfg.eps * jnp.eye(k, dtype=M.dtype)
     else:
         fix_hi = fix_lo = jnp.zeros_like(sq.qt, bool)
@@ -315,9 +322,10 @@ def fast_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneR
         # stage's face exchanges finish ~70 % of such lanes at a quarter of the
         # safeguarded loop's cost.
         stage = jnp.where(fast, Stage.DONE, Stage.QR)
+    # (``converged`` also on a certified point sent to the QR stage: it stays the answer
+    # when the QR cannot certify a point of its own)
     return _result(data, insp, sq, pt.zt, pt.w, pt.mu_hi, pt.mu_lo, pt.err,
-                   prev.iterations + pr.iterations, fast & (stage == Stage.DONE),
-                   jnp.zeros((), bool), stage, cfg)
+                   prev.iterations + pr.iterations, fast, jnp.zeros((), bool), stage, cfg)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
@@ -330,19 +338,23 @@ def qr_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneRes
     if k + (2 * n if cfg.box else 0) == 0:  # no rows, no bounds: the fast path's answer
         return prev._replace(stage=jnp.asarray(Stage.DONE, jnp.int32))
     w0, mh0, ml0 = _to_scaled(sq, prev)
+    # a certified point only needs the QR to confirm or sharpen it, not to repair its face
+    passes = jnp.where(prev.converged, CERTIFIED_FACE_PASSES, FACE_PASSES)
     if cfg.box:  # bounds as bounds: the QR of the face rows over the free variables
         zt, w, mu_hi, mu_lo, err = box_face_solve(sq.C, sq.d, sq.qt, sq.lo, sq.hi, sq.is_eq,
-                                                  w0, mh0 > 0, ml0 > 0, cfg.tol)
+                                                  w0, mh0 > 0, ml0 > 0, cfg.tol, passes)
     else:
-        zt, w, err = face_solve(row_view(sq, False), w0, cfg.tol)
+        zt, w, err = face_solve(row_view(sq, False), w0, cfg.tol, passes)
         mu_hi = mu_lo = jnp.zeros_like(zt)
     ok = (err <= FAST_MARGIN * cfg.tol) & jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(w))
     out = _result(data, insp, sq, zt, w, mu_hi, mu_lo, err, prev.iterations, ok,
                   jnp.zeros((), bool), jnp.where(ok, Stage.DONE, Stage.SAFEGUARD), cfg)
-    # not certified: on to the safeguarded path from the fast path's multipliers
+    # not certified: a certified fast-path point (float32, ill-conditioned face) is the
+    # answer as it is; any other goes on to the safeguarded path from its multipliers
     take = ok | out.converged
+    kept = jnp.where(prev.converged, Stage.DONE, out.stage).astype(jnp.int32)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(take, a, b), out,
-                                  prev._replace(stage=out.stage))
+                                  prev._replace(stage=kept))
 
 
 @partial(jax.jit, static_argnames=("cfg",))
