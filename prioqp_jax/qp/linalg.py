@@ -1,10 +1,13 @@
-"""Small dense linear algebra written for ``vmap`` (no batched LAPACK on tiny matrices).
+"""Small dense linear algebra written for ``vmap``.
 
-Batched LAPACK calls on matrices of a few dozen rows run one small call per problem and
-are several times slower under ``vmap`` than a loop of fused vector operations; they also
-deadlocked inside a two-device sharded program (``lstsq``). Everything here is written for
-one problem and loops over columns with ``lax.fori_loop`` (the program size stays linear in
-the dimension).
+Everything here is written for one problem and loops over columns with ``lax.fori_loop``
+(the program size stays linear in the dimension): on the solver's typical faces (a few
+rows) a loop of fused vector operations is as fast as a batched LAPACK call, or faster.
+The loops cost ``k^3`` and copy a column per step, so from ``LAPACK_CHOLESKY_MIN`` rows on
+the Cholesky factor, and from ``LAPACK_SOLVE_MIN`` rows its triangular solves, are
+batched LAPACK calls instead (``benchmarks/linalg_kernels.py``, batches of 256 and 4,096:
+at 24 rows LAPACK's factor is 1.4-9.6x faster than the loop, at 80 rows 5-16x; its
+solves 1.1-1.9x at 48 rows; below those sizes the loop is as fast or faster on 256).
 """
 
 from __future__ import annotations
@@ -15,10 +18,32 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+#: Rows from which :func:`cholesky` is LAPACK's (``jnp.linalg.cholesky``).
+LAPACK_CHOLESKY_MIN = 24
+#: Rows from which :func:`cho_solve` is LAPACK's (two triangular solves).
+LAPACK_SOLVE_MIN = 48
+
 
 def cholesky(M: jax.Array) -> jax.Array:
-    """Lower Cholesky factor of a small SPD matrix ``M (k, k)`` (left-looking, one
-    matrix-vector product per column)."""
+    """Lower Cholesky factor of a small SPD matrix ``M (k, k)``: :func:`cholesky_loop`, or
+    LAPACK's from ``LAPACK_CHOLESKY_MIN`` rows. A matrix that is not positive definite
+    gives NaN entries."""
+    if M.shape[-1] >= LAPACK_CHOLESKY_MIN:
+        return jnp.linalg.cholesky(M, symmetrize_input=False)  # (the lower triangle, as the loop)
+    return cholesky_loop(M)
+
+
+def cho_solve(L: jax.Array, r: jax.Array) -> jax.Array:
+    """Solve ``L L' x = r`` for ``L (k, k)`` lower triangular, ``r (k,)``:
+    :func:`cho_solve_loop`, or LAPACK's from ``LAPACK_SOLVE_MIN`` rows."""
+    if L.shape[-1] >= LAPACK_SOLVE_MIN:
+        return jax.scipy.linalg.cho_solve((L, True), r)
+    return cho_solve_loop(L, r)
+
+
+def cholesky_loop(M: jax.Array) -> jax.Array:
+    """Lower Cholesky factor of ``M (k, k)``, left-looking: one matrix-vector product per
+    column."""
     k = M.shape[-1]
     rows = jnp.arange(k)
 
@@ -30,8 +55,8 @@ def cholesky(M: jax.Array) -> jax.Array:
     return lax.fori_loop(0, k, step, jnp.zeros_like(M))
 
 
-def cho_solve(L: jax.Array, r: jax.Array) -> jax.Array:
-    """Solve ``L L' x = r`` for ``L (k, k)`` lower triangular, ``r (k,)``."""
+def cho_solve_loop(L: jax.Array, r: jax.Array) -> jax.Array:
+    """Solve ``L L' x = r`` by a forward and a backward substitution loop."""
     k = L.shape[-1]
 
     def fwd(i, u):  # L u = r; entries >= i of u are still zero
@@ -76,13 +101,19 @@ def face_qr(C: jax.Array, a: jax.Array, dependent_threshold: float) -> FaceQR:
 
     Classical Gram-Schmidt with one reorthogonalization (as accurate as Householder here).
     A row whose component orthogonal to the earlier taken rows is at most
-    ``dependent_threshold`` of its norm is not taken (its multiplier will be 0).
+    ``dependent_threshold`` of its norm is not taken (its multiplier will be 0). The loop
+    visits the face rows only (in index order), not all ``k``: a face is often a small part
+    of the rows.
     """
     k, n = C.shape
     dtype = C.dtype
+    iota = jnp.arange(k)
+    order = jnp.argsort(jnp.where(a, iota, k + iota))  # the face rows first, in index order
+    count = jnp.sum(a.astype(jnp.int32))
 
-    def gram_schmidt(i, st):
+    def gram_schmidt(t, st):
         Q, R, taken = st
+        i = order[t]
         ci = C[i]
         coef = Q @ ci
         v = ci - Q.T @ coef
@@ -96,7 +127,7 @@ def face_qr(C: jax.Array, a: jax.Array, dependent_threshold: float) -> FaceQR:
         return Q, R, taken.at[i].set(ok)
 
     init = (jnp.zeros((k, n), dtype), jnp.zeros((k, k), dtype), jnp.zeros((k,), bool))
-    return FaceQR(*lax.fori_loop(0, k, gram_schmidt, init))
+    return FaceQR(*lax.fori_loop(0, count, gram_schmidt, init))
 
 
 def face_forward(f: FaceQR, r: jax.Array) -> jax.Array:

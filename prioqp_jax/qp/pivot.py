@@ -103,22 +103,24 @@ class _State(NamedTuple):
     by_force: jax.Array  # it is a forced (warm-start / equality) pivot
 
 
-def reduced_dual(H, c, C, qt, lo, hi, fix_hi, fix_lo, eps):
+def reduced_dual(c, C, qt, lo, hi, fix_hi, fix_lo, eps):
     """The rows' regularized dual ``(M_F (k, k), c_F (k,))`` with the variables in
     ``fix_hi | fix_lo`` fixed at their bound, built directly (a warm start's bounds).
 
     ``M_F = M - sum_j c_j c_j' / pi0`` and ``c_F = c - sum_j c_j (q~_j + beta_j) / pi0`` over
-    the fixed ``j`` (``c_j = C~[:, j]``, ``pi0 = 1 + eps``): what pivoting on those bounds
-    one by one gives.
+    the fixed ``j`` (``c_j = C~[:, j]``, ``pi0 = 1 + eps``, ``M = C~ C~' + eps I``): what
+    pivoting on those bounds one by one gives. ``M_F`` is one product,
+    ``C~ diag(1 - [j fixed] / pi0) C~' + eps I``: the dual Hessian ``C~ C~'`` itself is not
+    needed (a second ``k x k x n`` product, the largest cost of a warm face with many rows).
     """
-    k = H.shape[0]
+    k = C.shape[0]
     fixed = fix_hi | fix_lo
     pi0 = 1.0 + eps
     beta = jnp.where(fix_hi, hi, jnp.where(fix_lo, lo, 0.0))
     wt = jnp.where(fixed, 1.0 / pi0, 0.0)
-    Cw = C * wt[None, :]
-    M = H - Cw @ C.T + eps * jnp.eye(k, dtype=H.dtype)
-    return M, c - Cw @ (qt + beta)
+    keep = jnp.where(fixed, eps / pi0, 1.0)  # 1 - wt, without its rounding
+    M = (C * keep[None, :]) @ C.T + eps * jnp.eye(k, dtype=C.dtype)
+    return M, c - (C * wt[None, :]) @ (qt + beta)
 
 
 def bound_values(C, qt, lo, hi, w, fix_hi, fix_lo, pi0):
@@ -139,7 +141,8 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots, box=None,
 
     Args:
         H: ``(k, k)`` symmetric PSD dual Hessian of the rows (unit diagonal for nonzero
-            rows). c: ``(k,)`` dual linear term.
+            rows; not read with ``box``, whose reduced dual is built from ``C``).
+            c: ``(k,)`` dual linear term.
         is_eq: ``(k,)`` bool, free multipliers (equality rows).
         W0: ``(k,)`` bool, warm-start rows (pivoted in first).
         eps: proximal regularization, ``M = H + eps I``. tol: a basic variable below
@@ -149,7 +152,7 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots, box=None,
             scaled problem (static presence; ``+-inf`` entries are absent bounds).
         fix0: with ``box``, ``(fix_hi, fix_lo)`` bool ``(n,)`` warm-start bounds.
     """
-    k = H.shape[0]
+    k = c.shape[0]
     dtype = c.dtype
     iota = jnp.arange(k)
     forced = is_eq | W0
@@ -163,7 +166,7 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots, box=None,
         C, qt, lo, hi = box
         n = C.shape[1]
         fh0, fl0 = fix0 if fix0 is not None else (jnp.zeros((n,), bool),) * 2
-        T0, v0 = reduced_dual(H, c, C, qt, lo, hi, fh0, fl0, eps)
+        T0, v0 = reduced_dual(c, C, qt, lo, hi, fh0, fl0, eps)
     K = k + 2 * n
     kiota = jnp.arange(K)
 
