@@ -2,9 +2,9 @@
 
 :mod:`prioqp_jax.qp.linalg` factors face matrices by a loop of fused vector operations
 (``cholesky_loop``, ``cho_solve_loop``) up to ``LAPACK_CHOLESKY_MIN`` / ``LAPACK_SOLVE_MIN``
-rows and by batched LAPACK calls (``jnp.linalg.cholesky``, ``jax.scipy.linalg.cho_solve``)
-from there on; this script measures that choice. For each dtype, batch and size ``k``:
-random SPD matrices ``A A' + I`` (``A`` of ``k x 2k``), the answers first (both factors
+rows and by batched LAPACK calls (``cholesky_lapack``, ``cho_solve_lapack``) from there
+on; this script measures that choice. For each dtype, batch and size ``k``: random SPD
+matrices ``A A' + I`` (``A`` of ``k x 2k``), the answers first (both factors
 agree, both solves solve), then both variants timed in alternating rounds under ``vmap``
 (best round, microseconds per matrix). Writes ``linalg_kernels.json``.
 
@@ -29,17 +29,11 @@ from prioqp_jax.outputs import check_output_dir, output_set  # noqa: E402
 from prioqp_jax.qp.linalg import (  # noqa: E402
     LAPACK_CHOLESKY_MIN,
     LAPACK_SOLVE_MIN,
+    cho_solve_lapack,
     cho_solve_loop,
+    cholesky_lapack,
     cholesky_loop,
 )
-
-
-def lapack_solve(L, r):
-    return jax.scipy.linalg.cho_solve((L, True), r)
-
-
-def lapack_cholesky(M):
-    return jnp.linalg.cholesky(M, symmetrize_input=False)
 
 
 def best_times(fns, args, rounds):
@@ -74,8 +68,8 @@ def main():
     except ValueError as err:
         raise SystemExit(str(err)) from None
 
-    ours_chol, lap_chol = jax.jit(jax.vmap(cholesky_loop)), jax.jit(jax.vmap(lapack_cholesky))
-    ours_solve, lap_solve = jax.jit(jax.vmap(cho_solve_loop)), jax.jit(jax.vmap(lapack_solve))
+    ours_chol, lap_chol = jax.jit(jax.vmap(cholesky_loop)), jax.jit(jax.vmap(cholesky_lapack))
+    ours_solve, lap_solve = jax.jit(jax.vmap(cho_solve_loop)), jax.jit(jax.vmap(cho_solve_lapack))
     rows = []
     for dtype in (jnp.float32, jnp.float64):
         tol = 1e-3 if dtype == jnp.float32 else 1e-10

@@ -29,7 +29,7 @@ def cholesky(M: jax.Array) -> jax.Array:
     LAPACK's from ``LAPACK_CHOLESKY_MIN`` rows. A matrix that is not positive definite
     gives NaN entries."""
     if M.shape[-1] >= LAPACK_CHOLESKY_MIN:
-        return jnp.linalg.cholesky(M, symmetrize_input=False)  # (the lower triangle, as the loop)
+        return cholesky_lapack(M)
     return cholesky_loop(M)
 
 
@@ -37,8 +37,19 @@ def cho_solve(L: jax.Array, r: jax.Array) -> jax.Array:
     """Solve ``L L' x = r`` for ``L (k, k)`` lower triangular, ``r (k,)``:
     :func:`cho_solve_loop`, or LAPACK's from ``LAPACK_SOLVE_MIN`` rows."""
     if L.shape[-1] >= LAPACK_SOLVE_MIN:
-        return jax.scipy.linalg.cho_solve((L, True), r)
+        return cho_solve_lapack(L, r)
     return cho_solve_loop(L, r)
+
+
+def cholesky_lapack(M: jax.Array) -> jax.Array:
+    """LAPACK's lower Cholesky factor of ``M (k, k)``, from its lower triangle (as
+    :func:`cholesky_loop` reads it)."""
+    return jnp.linalg.cholesky(M, symmetrize_input=False)
+
+
+def cho_solve_lapack(L: jax.Array, r: jax.Array) -> jax.Array:
+    """Solve ``L L' x = r`` by LAPACK's two triangular solves."""
+    return jax.scipy.linalg.cho_solve((L, True), r)
 
 
 def cholesky_loop(M: jax.Array) -> jax.Array:
@@ -107,8 +118,7 @@ def face_qr(C: jax.Array, a: jax.Array, dependent_threshold: float) -> FaceQR:
     """
     k, n = C.shape
     dtype = C.dtype
-    iota = jnp.arange(k)
-    order = jnp.argsort(jnp.where(a, iota, k + iota))  # the face rows first, in index order
+    order = jnp.nonzero(a, size=k, fill_value=0)[0]  # the face rows, in index order
     count = jnp.sum(a.astype(jnp.int32))
 
     def gram_schmidt(t, st):

@@ -104,23 +104,23 @@ class _State(NamedTuple):
 
 
 def reduced_dual(c, C, qt, lo, hi, fix_hi, fix_lo, eps):
-    """The rows' regularized dual ``(M_F (k, k), c_F (k,))`` with the variables in
-    ``fix_hi | fix_lo`` fixed at their bound, built directly (a warm start's bounds).
+    """The rows' dual ``(H_F (k, k), c_F (k,))`` with the variables in ``fix_hi | fix_lo``
+    fixed at their bound, built directly (a warm start's bounds): ``M_F = H_F + eps I`` is
+    the regularized dual that pivoting on those bounds one by one gives.
 
-    ``M_F = M - sum_j c_j c_j' / pi0`` and ``c_F = c - sum_j c_j (q~_j + beta_j) / pi0`` over
-    the fixed ``j`` (``c_j = C~[:, j]``, ``pi0 = 1 + eps``, ``M = C~ C~' + eps I``): what
-    pivoting on those bounds one by one gives. ``M_F`` is one product,
-    ``C~ diag(1 - [j fixed] / pi0) C~' + eps I``: the dual Hessian ``C~ C~'`` itself is not
-    needed (a second ``k x k x n`` product, the largest cost of a warm face with many rows).
+    With ``c_j = C~[:, j]`` and ``pi0 = 1 + eps``, over the fixed ``j``:
+    ``M_F = C~ C~' + eps I - sum_j c_j c_j' / pi0`` and
+    ``c_F = c - sum_j c_j (q~_j + beta_j) / pi0``. ``H_F`` is one product,
+    ``C~ diag(keep) C~'`` with ``keep_j = eps / pi0`` on fixed and 1 on free variables: the
+    dual Hessian ``C~ C~'`` itself is not needed (a second ``k x k x n`` product, the
+    largest cost of a warm face with many rows).
     """
-    k = C.shape[0]
     fixed = fix_hi | fix_lo
     pi0 = 1.0 + eps
     beta = jnp.where(fix_hi, hi, jnp.where(fix_lo, lo, 0.0))
     wt = jnp.where(fixed, 1.0 / pi0, 0.0)
     keep = jnp.where(fixed, eps / pi0, 1.0)  # 1 - wt, without its rounding
-    M = (C * keep[None, :]) @ C.T + eps * jnp.eye(k, dtype=C.dtype)
-    return M, c - (C * wt[None, :]) @ (qt + beta)
+    return (C * keep[None, :]) @ C.T, c - (C * wt[None, :]) @ (qt + beta)
 
 
 def bound_values(C, qt, lo, hi, w, fix_hi, fix_lo, pi0):
@@ -166,7 +166,8 @@ def principal_pivoting(H, c, is_eq, W0, *, eps, tol, max_pivots, box=None,
         C, qt, lo, hi = box
         n = C.shape[1]
         fh0, fl0 = fix0 if fix0 is not None else (jnp.zeros((n,), bool),) * 2
-        T0, v0 = reduced_dual(c, C, qt, lo, hi, fh0, fl0, eps)
+        HF, v0 = reduced_dual(c, C, qt, lo, hi, fh0, fl0, eps)
+        T0 = HF + eps * jnp.eye(k, dtype=dtype)
     K = k + 2 * n
     kiota = jnp.arange(K)
 

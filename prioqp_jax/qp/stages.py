@@ -270,11 +270,9 @@ def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneR
     insp, sq = _prepare(data, center, cfg)
     w0, mh0, ml0 = _to_scaled(sq, prev)
     a = sq.is_eq | (w0 > 0)
-    k = w0.shape[0]
     if cfg.box:
         fix_hi, fix_lo = mh0 > 0, ml0 > 0
         M, cF = reduced_dual(sq.c, sq.C, sq.qt, sq.lo, sq.hi, fix_hi, fix_lo, cfg.eps)
-        M = M - cfg.eps * jnp.eye(k, dtype=M.dtype)
     else:
         fix_hi = fix_lo = jnp.zeros_like(sq.qt, bool)
         M, cF = sq.H, sq.c
