@@ -375,3 +375,57 @@ def test_an_arena_smaller_than_the_team_is_primal_infeasible(dtype):
     gap = h @ y + np.where(yu > 0, ub, 0) @ yu - np.where(yl > 0, lb, 0) @ yl
     assert gap < 0
     assert np.max(np.abs(G.T @ y + yu - yl)) <= 1e-3 * abs(gap)
+
+
+def _slack_heavy_controller_qp(dtype):
+    """A float32 Monte-Carlo step's QP (``prioqp montecarlo --dtype float32``, seed 0, team
+    337, step 614): 12 inputs in [-0.5, 0.5], 4 free slacks, 4 task rows, 3 priority rows
+    with l = 0.0138 and the all-pairs stack's zero padding row. Feasible (every controller
+    QP is: the slacks are free), its solution has slacks up to ~400."""
+    l = 0.013824413530528545
+    G = np.zeros((8, 16))
+    G[0, :12] = [-0.6554736495018005, -0.2974162995815277, -0.005097778979688883,
+                 0.0057708085514605045, 0.008877813816070557, 0.47693949937820435,
+                 -0.006980127189308405, -0.005688372068107128, 0.38733193278312683,
+                 -0.1747317612171173, 0.27134183049201965, -0.004873910453170538]
+    G[1, :2] = [0.9117650389671326, 0.4107121527194977]
+    G[2, 2:4] = [0.7401225566864014, 0.6724720597267151]
+    G[3, 4:6] = [0.0845353752374649, -0.9964205026626587]
+    G[np.arange(4), 12 + np.arange(4)] = -1.0
+    G[4, [12, 13]] = [-l, 1.0]
+    G[5, [12, 14]] = [1.0, -l]
+    G[6, [14, 15]] = [1.0, -l]
+    h = np.array([-0.4160594642162323, -0.46583205461502075, -0.3276592493057251,
+                  -0.29289183020591736, 0.0, 0.0, 0.0, 0.0])
+    P = np.r_[np.full(12, 2.0), np.full(4, 142.77392578125)]
+    lb = np.r_[np.full(12, -0.5), np.full(4, -np.inf)]
+    return tuple(jnp.asarray(a, dtype) for a in (P, np.zeros(16), G, h, lb, -lb))
+
+
+def test_a_feasible_problem_whose_slacks_are_large_is_never_primal_infeasible():
+    """The multipliers below (float32's, at XLA's default optimization) are no Farkas
+    certificate: their residual ``G'y + y_ub - y_lb`` on the last slack's column is 1.9e-4,
+    the whole of that column's terms (the largest column's are 2.0), and a slack of ~400
+    closes their gap of -0.076: the certificate must rule out every ``|z|_inf < 1 /
+    sqrt(ulp)``, so the status is never PRIMAL_INFEASIBLE; float64 solves the problem."""
+    from prioqp_jax.qp.certificate import farkas_certificate
+
+    y = [0.9900879263877869, 0.7169734835624695, 0.0, 0.0, 0.7169763445854187, 1.0,
+         0.013913825154304504, 0.0]
+    y_lb = [0.004733245819807053, 0.0, 0.0, 0.005716265179216862, 0.008790559135377407,
+            0.47221457958221436, 0.0, 0.0, 0.3834907114505768, 0.0, 0.26865243911743164, 0.0,
+            0.0, 0.0, 0.0, 0.0]
+    y_ub = [0.0, 0.0, 0.00504376320168376, 0.0, 0.0, 0.0, 0.006915445439517498,
+            0.005632202140986919, 0.0, 0.17299936711788177, 0.0, 0.004824170842766762, 0.0,
+            0.0, 0.0, 0.0]
+    P, q, G, h, lb, ub = _slack_heavy_controller_qp(F32)
+    none = jnp.zeros((0, 16), F32), jnp.zeros((0,), F32)
+    assert not bool(farkas_certificate(G, h, *none, lb, ub, jnp.asarray(y, F32),
+                                       none[1], jnp.asarray(y_lb, F32), jnp.asarray(y_ub, F32)))
+    sol = solve_qp(P, q, G, h, lb=lb, ub=ub)
+    assert int(sol.status) != QPStatus.PRIMAL_INFEASIBLE, sol
+    P, q, G, h, lb, ub = _slack_heavy_controller_qp(F64)
+    sol = solve_qp(P, q, G, h, lb=lb, ub=ub)
+    assert int(sol.status) == QPStatus.SOLVED
+    assert float(jnp.max(sol.z[12:])) > 100  # the large slacks that make it feasible
+    assert _violation(G, h, sol.z) <= 1e-12

@@ -88,7 +88,17 @@ def farkas_certificate(G, h, A, b, lb, ub, y_ineq, y_eq, y_lb, y_ub):
     ``sqrt(ulp)`` of the largest sum of its terms' magnitudes, and ``h'y + b'y_eq +
     ub'y_ub - lb'y_lb`` negative by more than ``64 ulp`` of the sum of its terms'
     magnitudes (so that rounding cannot account for it). Absent rows and bounds must carry
-    no multiplier."""
+    no multiplier.
+
+    Every feasible ``z`` would satisfy ``r'z >= gap`` (``r = G'y + A'y_eq + y_ub - y_lb``,
+    ``gap = h'y + ...`` above), so a nonzero ``r`` proves infeasibility only for the ``z``
+    with ``|r'z| < -gap``. A component of ``r`` on a variable with the matching bound (``r_j
+    > 0`` and ``lb_j`` finite, or ``r_j < 0`` and ``ub_j`` finite) is absorbed exactly into
+    that bound's multiplier (the gap changes by ``-lb_j r_j`` or ``-ub_j r_j``); on the
+    other variables the certificate must also rule out every ``|z|_inf < 1 / sqrt(ulp)``:
+    ``sum |r_j| <= sqrt(ulp) |gap|``. (A controller QP's free slacks can be ~1e2 where
+    its inputs are ~1: a residual of 1.9e-4 on a slack's column, small against the largest
+    column's terms, does not prove a gap of -0.076.)"""
     dtype = y_ineq.dtype
     ulp = jnp.finfo(dtype).eps
     present = h < jnp.inf
@@ -107,7 +117,13 @@ def farkas_certificate(G, h, A, b, lb, ub, y_ineq, y_eq, y_lb, y_ub):
     small = jnp.max(jnp.abs(r), initial=0.0) <= jnp.sqrt(ulp) * jnp.max(terms, initial=0.0)
     negative = gap < -64 * ulp * gap_terms
     finite = jnp.isfinite(gap) & jnp.all(jnp.isfinite(r))
-    return signs & ~absent & small & negative & finite
+    # the residual absorbed by bounds, and what is left on the other variables
+    to_lb, to_ub = (r > 0) & has_lb, (r < 0) & has_ub
+    gap_bounded = gap - jnp.sum(jnp.where(to_lb, lb0 * r, 0.0)) - jnp.sum(
+        jnp.where(to_ub, ub0 * r, 0.0))
+    rest = jnp.sum(jnp.where(to_lb | to_ub, 0.0, jnp.abs(r)))
+    radius = (gap_bounded < 0) & (rest <= jnp.sqrt(ulp) * -gap_bounded)
+    return signs & ~absent & small & negative & finite & radius
 
 
 def unbounded_certificate(P, q, G, h, A, b, lb, ub, d):
