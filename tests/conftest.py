@@ -27,7 +27,8 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 2**30))  # LRU, 
 # not speed; the benchmarks time XLA's defaults. PRIOQP_TEST_XLA_DEFAULTS=1 tests those.
 # Appended to the environment, so the tests' subprocesses compile the same way; tests that
 # need two host devices add their flag to these.
-FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+from compile_flags import FAST_COMPILE_FLAGS  # noqa: E402
+
 if os.environ.get("PRIOQP_TEST_XLA_DEFAULTS") != "1":
     _flags = os.environ.get("XLA_FLAGS", "")
     if FAST_COMPILE_FLAGS not in _flags:  # (xdist workers inherit the controller's)

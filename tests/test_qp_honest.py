@@ -419,9 +419,9 @@ def test_a_feasible_problem_whose_slacks_are_large_is_never_primal_infeasible():
             0.005632202140986919, 0.0, 0.17299936711788177, 0.0, 0.004824170842766762, 0.0,
             0.0, 0.0, 0.0]
     P, q, G, h, lb, ub = _slack_heavy_controller_qp(F32)
-    none = jnp.zeros((0, 16), F32), jnp.zeros((0,), F32)
-    assert not bool(farkas_certificate(G, h, *none, lb, ub, jnp.asarray(y, F32),
-                                       none[1], jnp.asarray(y_lb, F32), jnp.asarray(y_ub, F32)))
+    A, b = jnp.zeros((0, 16), F32), jnp.zeros((0,), F32)  # no equality rows
+    assert not bool(farkas_certificate(G, h, A, b, lb, ub, jnp.asarray(y, F32), b,
+                                       jnp.asarray(y_lb, F32), jnp.asarray(y_ub, F32)))
     sol = solve_qp(P, q, G, h, lb=lb, ub=ub)
     assert int(sol.status) != QPStatus.PRIMAL_INFEASIBLE, sol
     P, q, G, h, lb, ub = _slack_heavy_controller_qp(F64)

@@ -23,8 +23,11 @@ import argparse
 import os
 import sys
 import time
+from pathlib import Path
 
-FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from compile_flags import FAST_COMPILE_FLAGS  # noqa: E402
+
 VARIANTS = ("all stages", "without safeguarded stage", "without QR and safeguarded stages")
 #: (variables, inequality rows) of the programs built per variant, batch 64, float64
 SHAPES = ((8, 10), (5, 3), (9, 4))
@@ -76,11 +79,9 @@ def _run_all(args) -> int:
 def _measure(variant: str) -> int:
     import json
 
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
+    from trace_time import time_program  # (this folder; sets jax_enable_x64)
 
     import prioqp_jax.qp.driver as driver
     from prioqp_jax.qp import QPStatus, solve_qp_batch
@@ -102,20 +103,14 @@ def _measure(variant: str) -> int:
         q = jnp.asarray(rng.normal(size=(B, n)))
         G = jnp.asarray(rng.normal(size=(B, m, n)))
         h = jnp.asarray(rng.uniform(0, 1, (B, m)))  # z = 0 is feasible: every problem solvable
-        fn = jax.jit(lambda P, q, G, h: solve_qp_batch(P, q, G, h))
-        t0 = time.perf_counter()
-        traced = fn.trace(P, q, G, h)
-        t1 = time.perf_counter()
-        lowered = traced.lower()
-        t2 = time.perf_counter()
-        compiled = lowered.compile()
-        t3 = time.perf_counter()
+        trace_s, lower_s, compile_s, lowered, compiled = time_program(
+            lambda *a: solve_qp_batch(*a), (P, q, G, h))
         sol = compiled(P, q, G, h)
         if variant == VARIANTS[0] and not bool(jnp.all(sol.status == QPStatus.SOLVED)):
             raise SystemExit(f"the solver left problems of shape {(n, m)} unsolved")
-        totals["trace_s"] += t1 - t0
-        totals["lower_s"] += t2 - t1
-        totals["compile_s"] += t3 - t2
+        totals["trace_s"] += trace_s
+        totals["lower_s"] += lower_s
+        totals["compile_s"] += compile_s
         totals["hlo_lines"] += lowered.as_text().count("\n")
     print(json.dumps({"variant": variant, **totals}))
     return 0

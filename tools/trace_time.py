@@ -55,6 +55,18 @@ def programs(batch: int):
             "solve_qp_batch": (lambda *a: solve_qp_batch(*a), family(7))}
 
 
+def time_program(f, args):
+    """Trace, lower and compile ``jax.jit(f)`` on ``args``: ``(trace_s, lower_s, compile_s,
+    lowered, compiled)``."""
+    t0 = time.perf_counter()
+    traced = jax.jit(f).trace(*args)
+    t1 = time.perf_counter()
+    lowered = traced.lower()
+    t2 = time.perf_counter()
+    compiled = lowered.compile()
+    return t1 - t0, t2 - t1, time.perf_counter() - t2, lowered, compiled
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=16, help="problems per batched program")
@@ -68,16 +80,12 @@ def main():
         raise SystemExit(str(err)) from None
     rows = {}
     for name, (f, a) in programs(args.batch).items():
-        t = time.perf_counter()
-        traced = jax.jit(f).trace(*a)
-        t1 = time.perf_counter()
-        lowered = traced.lower()
-        t2 = time.perf_counter()
-        out = jax.device_get(lowered.compile()(*a))
+        trace_s, lower_s, _, _, compiled = time_program(f, a)
+        out = jax.device_get(compiled(*a))
         digest = hashlib.sha256(b"".join(np.asarray(x).tobytes()
                                          for x in jax.tree_util.tree_leaves(out))).hexdigest()
-        rows[name] = dict(trace_s=t1 - t, lower_s=t2 - t1, outputs_sha256=digest)
-        print(f"{name:22s} trace {t1 - t:5.2f} s  lower {t2 - t1:5.2f} s  {digest[:12]}")
+        rows[name] = dict(trace_s=trace_s, lower_s=lower_s, outputs_sha256=digest)
+        print(f"{name:22s} trace {trace_s:5.2f} s  lower {lower_s:5.2f} s  {digest[:12]}")
     total = sum(r["trace_s"] + r["lower_s"] for r in rows.values())
     print(f"trace + lower: {total:.2f} s ({prioqp_jax.__file__})")
     res = dict(package=prioqp_jax.__file__, batch=args.batch, total_s=total, programs=rows,

@@ -119,8 +119,7 @@ def farkas_certificate(G, h, A, b, lb, ub, y_ineq, y_eq, y_lb, y_ub):
     finite = jnp.isfinite(gap) & jnp.all(jnp.isfinite(r))
     # the residual absorbed by bounds, and what is left on the other variables
     to_lb, to_ub = (r > 0) & has_lb, (r < 0) & has_ub
-    gap_bounded = gap - jnp.sum(jnp.where(to_lb, lb0 * r, 0.0)) - jnp.sum(
-        jnp.where(to_ub, ub0 * r, 0.0))
+    gap_bounded = gap - jnp.where(to_lb, lb0, jnp.where(to_ub, ub0, 0.0)) @ r
     rest = jnp.sum(jnp.where(to_lb | to_ub, 0.0, jnp.abs(r)))
     radius = (gap_bounded < 0) & (rest <= jnp.sqrt(ulp) * -gap_bounded)
     return signs & ~absent & small & negative & finite & radius
