@@ -307,6 +307,32 @@ def test_an_objective_unbounded_below_is_dual_infeasible():
             assert np.all(d[np.isfinite(np.asarray(lb))] >= -1e-8)
 
 
+@pytest.mark.parametrize("dtype", [F32, F64], ids=["float32", "float64"])
+def test_a_small_curvature_is_bounded_not_dual_infeasible(dtype):
+    """``P = diag(1e6, 1e-6)`` is positive definite: the minimizer of ``1/2 z'Pz - z_2``
+    under ``z_1 <= 1`` is ``z = (0, 1e6)``. Its ratio of eigenvalues is at the threshold
+    where the solver takes proximal steps, and those steps move by about one unit each
+    along ``e_2``, where ``|P e_2| = 1e-6`` is small against ``|P| = 1e6``; the direction
+    was once returned as a proof of unboundedness. The objective along ``e_2`` is least at
+    ``t = 1e6``, below ``1 / ulp`` in both dtypes, so ``e_2`` proves nothing, at every scale
+    of the objective; ``P = diag(1, 0)`` with the same ``q`` is unbounded along it."""
+    from prioqp_jax.qp.certificate import unbounded_certificate
+
+    G, h = jnp.array([[1.0, 0.0]], dtype), jnp.array([1.0], dtype)
+    none = jnp.zeros((0, 2), dtype), jnp.zeros((0,), dtype)
+    free = jnp.full((2,), -jnp.inf, dtype), jnp.full((2,), jnp.inf, dtype)
+    e2 = jnp.array([0.0, 1.0], dtype)
+    for scale in (1e-30, 1.0, 1e30):
+        P = jnp.array([1e6, 1e-6], dtype) * scale
+        q = jnp.array([0.0, -1.0], dtype) * scale
+        assert not bool(unbounded_certificate(P, q, G, h, *none, *free, e2))
+        assert bool(unbounded_certificate(P.at[1].set(0.0), q, G, h, *none, *free, e2))
+        sol = _one(P, q, G, h)
+        assert int(sol.status) != QPStatus.DUAL_INFEASIBLE, (scale, sol)
+        if int(sol.status) == QPStatus.SOLVED:
+            np.testing.assert_allclose(sol.z, [0.0, 1e6], rtol=1e-3)
+
+
 # --------------------------------------------------------------------------- the controller
 
 

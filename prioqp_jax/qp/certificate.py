@@ -7,7 +7,8 @@ Whatever the solver did internally, the final status is decided here on the unsc
 * ``PRIMAL_INFEASIBLE`` needs :func:`farkas_certificate`: ``y >= 0`` with
   ``G'y + A'y_eq + y_ub - y_lb ~ 0`` and ``h'y + b'y_eq + ub'y_ub - lb'y_lb < 0``;
 * ``DUAL_INFEASIBLE`` needs :func:`unbounded_certificate`: a direction ``d`` with
-  ``P d ~ 0``, ``G d <= 0``, ``A d = 0``, within the bounds' recession cone, ``q'd < 0``.
+  ``P d ~ 0``, ``G d <= 0``, ``A d = 0``, within the bounds' recession cone, ``q'd < 0``,
+  and a curvature ``d'P d`` that leaves the objective decreasing until ``|z|_inf = 1/ulp``.
 
 Every ratio is computed so that a huge or tiny scale cannot overflow into a false pass: an
 overflow gives ``inf`` or NaN, which fails every test.
@@ -128,9 +129,16 @@ def farkas_certificate(G, h, A, b, lb, ub, y_ineq, y_eq, y_lb, y_ub):
 def unbounded_certificate(P, q, G, h, A, b, lb, ub, d):
     """True when the direction ``d (n,)`` proves the objective unbounded below on a
     nonempty feasible set's recession cone: ``|P d|``, the rows' ``(G d)_+``, ``|A d|`` and
-    the bounds' wrong-way components at most ``sqrt(ulp)`` of their scales, and ``q'd`` below
-    ``-sqrt(ulp) |q|_inf |d|_inf``. (Feasibility itself is what the caller certifies with a
-    point; this only certifies the direction.)"""
+    the bounds' wrong-way components at most ``sqrt(ulp)`` of their scales, ``q'd`` below
+    ``-sqrt(ulp) |q|_inf |d|_inf``, and a curvature ``d'P d`` that cannot stop the descent
+    before ``|z|_inf = 1 / ulp``. (Feasibility itself is what the caller certifies with a
+    point; this only certifies the direction.)
+
+    The curvature: along ``t d`` the objective is ``t q'd + t^2/2 d'Pd``, least at ``t* =
+    -q'd / d'Pd``; the direction counts only if ``|t* d|_inf >= 1 / ulp`` (4.5e15 in
+    float64, 8.4e6 in float32), i.e. ``d'Pd <= ulp (-q'd) |d|_inf``. ``|P d| <= sqrt(ulp)
+    |P| |d|`` alone passes the positive definite ``P = diag(1e6, 1e-6)`` along ``e_2``,
+    whose minimizer with ``q = -e_2`` is at ``z_2 = 1e6``."""
     ulp = jnp.finfo(d.dtype).eps
     tol = jnp.sqrt(ulp)
     dinf = jnp.max(jnp.abs(d), initial=0.0)
@@ -145,5 +153,8 @@ def unbounded_certificate(P, q, G, h, A, b, lb, ub, d):
     ok &= jnp.all(jnp.abs(A @ d) <= tol * An * dinf)
     ok &= jnp.all(jnp.where(ub < jnp.inf, d <= tol * dinf, True))
     ok &= jnp.all(jnp.where(lb > -jnp.inf, d >= -tol * dinf, True))
-    ok &= q @ d < -tol * jnp.max(jnp.abs(q), initial=0.0) * dinf
+    descent = -(q @ d)
+    ok &= descent > tol * jnp.max(jnp.abs(q), initial=0.0) * dinf
+    curvature = d @ Pd
+    ok &= jnp.isfinite(curvature) & (curvature <= ulp * descent * dinf)
     return ok & (dinf > 0) & jnp.all(jnp.isfinite(d))

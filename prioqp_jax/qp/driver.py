@@ -31,7 +31,8 @@ passes the certificate on the *original* problem (``kkt_residual <= tol``), when
 proves the constraints infeasible (a Farkas ray: feasibility does not depend on ``P``),
 after ``prox_steps`` steps (``MAX_ITER``), or when the steps keep their length along one
 direction that proves the objective unbounded below (``DUAL_INFEASIBLE``: ``P d = 0``,
-``q'd < 0``, no row or bound blocking ``d``).
+``q'd < 0``, no row or bound blocking ``d``, and a curvature ``d'P d`` that cannot stop the
+descent before ``|z|_inf = 1 / ulp``: :func:`prioqp_jax.qp.certificate.unbounded_certificate`).
 """
 
 from __future__ import annotations
