@@ -308,29 +308,83 @@ def test_an_objective_unbounded_below_is_dual_infeasible():
 
 
 @pytest.mark.parametrize("dtype", [F32, F64], ids=["float32", "float64"])
-def test_a_small_curvature_is_bounded_not_dual_infeasible(dtype):
-    """``P = diag(1e6, 1e-6)`` is positive definite: the minimizer of ``1/2 z'Pz - z_2``
-    under ``z_1 <= 1`` is ``z = (0, 1e6)``. Its ratio of eigenvalues is at the threshold
-    where the solver takes proximal steps, and those steps move by about one unit each
-    along ``e_2``, where ``|P e_2| = 1e-6`` is small against ``|P| = 1e6``; the direction
-    was once returned as a proof of unboundedness. The objective along ``e_2`` is least at
-    ``t = 1e6``, below ``1 / ulp`` in both dtypes, so ``e_2`` proves nothing, at every scale
-    of the objective; ``P = diag(1, 0)`` with the same ``q`` is unbounded along it."""
+def test_a_small_curvature_or_a_far_row_is_bounded_not_dual_infeasible(dtype):
+    """Two bounded problems whose proximal steps move along ``e_2`` by about one unit each,
+    and which were once returned as unbounded along it:
+
+    * ``P = diag(1e6, 1e-6)`` (positive definite; at the eigenvalue ratio where the solver
+      takes proximal steps), ``q = -e_2``, ``z_1 <= 1``: least at ``z = (0, 1e6)``; ``|P e_2|
+      = 1e-6`` is small against ``|P| = 1e6``, but the objective along ``e_2`` is least at
+      ``t = 1e6``, below ``1 / ulp`` in both dtypes; at every scale of the objective;
+    * ``P = diag(1, 0)``, ``q = -e_2``, ``z_1 + 1e-9 z_2 <= 1``, ``z_1 >= -1`` (float64):
+      least at ``z = (-1, 2e9)``; ``G e_2 = 1e-9`` is small against ``|G| = 1``, but the
+      row stops ``e_2`` at ``z_2 ~ 1e9``.
+
+    ``P = diag(1, 0)`` with ``q = -e_2`` and no such row is unbounded along ``e_2``."""
     from prioqp_jax.qp.certificate import unbounded_certificate
 
     G, h = jnp.array([[1.0, 0.0]], dtype), jnp.array([1.0], dtype)
     none = jnp.zeros((0, 2), dtype), jnp.zeros((0,), dtype)
     free = jnp.full((2,), -jnp.inf, dtype), jnp.full((2,), jnp.inf, dtype)
-    e2 = jnp.array([0.0, 1.0], dtype)
+    e2, z = jnp.array([0.0, 1.0], dtype), jnp.array([0.0, 1e3], dtype)
     for scale in (1e-30, 1.0, 1e30):
         P = jnp.array([1e6, 1e-6], dtype) * scale
         q = jnp.array([0.0, -1.0], dtype) * scale
-        assert not bool(unbounded_certificate(P, q, G, h, *none, *free, e2))
-        assert bool(unbounded_certificate(P.at[1].set(0.0), q, G, h, *none, *free, e2))
+        assert not bool(unbounded_certificate(P, q, G, h, *none, *free, e2, z))
+        assert bool(unbounded_certificate(P.at[1].set(0.0), q, G, h, *none, *free, e2, z))
         sol = _one(P, q, G, h)
         assert int(sol.status) != QPStatus.DUAL_INFEASIBLE, (scale, sol)
         if int(sol.status) == QPStatus.SOLVED:
             np.testing.assert_allclose(sol.z, [0.0, 1e6], rtol=1e-3)
+    if dtype == F64:
+        P, q = jnp.array([1.0, 0.0]), jnp.array([0.0, -1.0])
+        G, h = jnp.array([[1.0, 1e-9]]), jnp.array([1.0])
+        lb = jnp.array([-1.0, -jnp.inf])
+        assert not bool(unbounded_certificate(P, q, G, h, *none, lb, free[1], e2, z))
+        sol = _one(P, q, G, h, lb=lb)
+        assert int(sol.status) != QPStatus.DUAL_INFEASIBLE, sol
+        if int(sol.status) == QPStatus.SOLVED:
+            np.testing.assert_allclose(sol.z, [-1.0, 2e9], rtol=1e-6)
+
+
+
+def test_a_random_unbounded_family_is_dual_infeasible():
+    """The converse of the test above: objectives that are unbounded below (rank-deficient
+    dense or singular diagonal ``P``, ``q'd < 0`` along a null direction ``d``, rows that
+    leave ``d`` open -- some exactly parallel to it -- and variables scaled by 1e-3..1e3)
+    are all ``DUAL_INFEASIBLE``, with a direction that keeps the certificate's promises:
+    its checks are strict, not so strict that a direction computed in floating point
+    fails them (a dense ``P``'s null direction has ``d'Pd`` at the rounding of its terms)."""
+    rng = np.random.default_rng(11)
+    B, n, m = 64, 6, 8
+    Ps, qs, Gs = [], [], []
+    for i in range(B):
+        X = rng.normal(size=(n, 3))
+        P = X @ X.T if i % 2 else np.diag(np.r_[rng.uniform(0.5, 2.0, 3), np.zeros(3)])
+        null = np.linalg.eigh(P)[1][:, :3] if i % 2 else np.eye(n)[:, 3:]
+        d = null @ rng.normal(size=3)
+        d /= np.max(np.abs(d))
+        q = rng.normal(size=n)
+        q -= (q @ d + 1.0) * d / (d @ d)  # q'd = -1
+        G = rng.normal(size=(m, n))
+        G -= np.maximum(G @ d, 0.0)[:, None] * 2 * d / (d @ d)  # G d <= 0
+        G[:2] -= np.outer(G[:2] @ d, d) / (d @ d)  # G d = 0
+        scale = 10.0 ** rng.uniform(-3, 3) if i % 4 >= 2 else 1.0
+        Ps.append(P / scale**2)
+        qs.append(q / scale)
+        Gs.append(G / scale)
+    P, q, G = (jnp.asarray(np.array(a)) for a in (Ps, qs, Gs))
+    h = jnp.asarray(rng.uniform(0.5, 2.0, (B, m)))
+    sol = solve_qp_batch(P, q, G, h)
+    assert np.all(np.asarray(sol.status) == QPStatus.DUAL_INFEASIBLE), np.asarray(sol.status)
+    d = np.asarray(sol.z)
+    np.testing.assert_allclose(np.max(np.abs(d), axis=1), 1.0)
+    assert np.all(np.einsum("bi,bi->b", np.asarray(q), d) < 0)
+    assert np.all(np.einsum("bij,bj->bi", np.asarray(G), d)
+                  <= 1e-8 * np.max(np.abs(np.asarray(G)), axis=2))
+    Pd = np.einsum("bij,bj->bi", np.asarray(P), d)
+    P_norm = np.max(np.sum(np.abs(np.asarray(P)), axis=2), axis=1)
+    assert np.all(np.max(np.abs(Pd), axis=1) <= np.sqrt(np.finfo(np.float64).eps) * P_norm)
 
 
 # --------------------------------------------------------------------------- the controller

@@ -7,8 +7,8 @@ Whatever the solver did internally, the final status is decided here on the unsc
 * ``PRIMAL_INFEASIBLE`` needs :func:`farkas_certificate`: ``y >= 0`` with
   ``G'y + A'y_eq + y_ub - y_lb ~ 0`` and ``h'y + b'y_eq + ub'y_ub - lb'y_lb < 0``;
 * ``DUAL_INFEASIBLE`` needs :func:`unbounded_certificate`: a direction ``d`` with
-  ``P d ~ 0``, ``G d <= 0``, ``A d = 0``, within the bounds' recession cone, ``q'd < 0``,
-  and a curvature ``d'P d`` that leaves the objective decreasing until ``|z|_inf = 1/ulp``.
+  ``P d ~ 0``, ``A d = 0``, ``q'd < 0``, along which, from a feasible point, neither the
+  curvature ``d'P d`` nor a row or bound stops the descent before ``|z|_inf = 1/ulp``.
 
 Every ratio is computed so that a huge or tiny scale cannot overflow into a false pass: an
 overflow gives ``inf`` or NaN, which fails every test.
@@ -126,35 +126,59 @@ def farkas_certificate(G, h, A, b, lb, ub, y_ineq, y_eq, y_lb, y_ub):
     return signs & ~absent & small & negative & finite & radius
 
 
-def unbounded_certificate(P, q, G, h, A, b, lb, ub, d):
-    """True when the direction ``d (n,)`` proves the objective unbounded below on a
-    nonempty feasible set's recession cone: ``|P d|``, the rows' ``(G d)_+``, ``|A d|`` and
-    the bounds' wrong-way components at most ``sqrt(ulp)`` of their scales, ``q'd`` below
-    ``-sqrt(ulp) |q|_inf |d|_inf``, and a curvature ``d'P d`` that cannot stop the descent
-    before ``|z|_inf = 1 / ulp``. (Feasibility itself is what the caller certifies with a
-    point; this only certifies the direction.)
+def unbounded_certificate(P, q, G, h, A, b, lb, ub, d, z):
+    """True when the direction ``d (n,)`` from the feasible point ``z (n,)`` proves the
+    objective unbounded below: along ``z + t d`` the objective decreases, and neither its
+    curvature nor a row or bound stops it before ``|t d|_inf = 1 / ulp`` (4.5e15 in
+    float64, 8.4e6 in float32). (That ``z`` is feasible is the caller's to certify.)
 
-    The curvature: along ``t d`` the objective is ``t q'd + t^2/2 d'Pd``, least at ``t* =
-    -q'd / d'Pd``; the direction counts only if ``|t* d|_inf >= 1 / ulp`` (4.5e15 in
-    float64, 8.4e6 in float32), i.e. ``d'Pd <= ulp (-q'd) |d|_inf``. ``|P d| <= sqrt(ulp)
-    |P| |d|`` alone passes the positive definite ``P = diag(1e6, 1e-6)`` along ``e_2``,
-    whose minimizer with ``q = -e_2`` is at ``z_2 = 1e6``."""
+    * ``|P d| <= sqrt(ulp) |P| |d|_inf`` and ``q'd < -sqrt(ulp) |q|_inf |d|_inf``;
+    * the curvature: the objective along ``t d`` is ``t q'd + t^2/2 d'Pd`` (plus a linear
+      term from ``z``), least at ``t* = -q'd / d'Pd``: ``d'Pd <= ulp (-q'd) |d|_inf``, or
+      ``d'Pd`` within ``64 ulp`` of its terms ``|d|'|P||d|`` (rounding: a dense ``P``'s null
+      direction; a diagonal ``P``'s terms are ``d'Pd`` itself);
+    * an inequality row or bound that ``d`` moves towards (``G_i d > 0``) blocks it at ``t =
+      s_i / G_i d`` (``s_i`` its slack at ``z``): ``G_i d <= ulp s_i |d|_inf``, or, for a row
+      active at ``z`` (``s_i`` within ``sqrt(ulp)`` of its scale, where a positive
+      ``G_i d`` may be the rounding of ``d``), ``G_i d <= sqrt(ulp) |G_i| |d|_inf``;
+    * equality rows: ``|A d| <= sqrt(ulp) |A_i| |d|_inf``.
+
+    ``|P d|`` small alone passes the positive definite ``P = diag(1e6, 1e-6)`` along
+    ``e_2`` (minimizer ``z_2 = 1e6`` for ``q = -e_2``), and ``G d`` small against ``|G|``
+    alone passes the row ``z_1 + 1e-9 z_2 <= 1`` with ``z_1 >= -1``, which stops ``e_2`` at
+    ``z_2 = 2e9``."""
     ulp = jnp.finfo(d.dtype).eps
     tol = jnp.sqrt(ulp)
     dinf = jnp.max(jnp.abs(d), initial=0.0)
-    present = h < jnp.inf
     Pd = P * d if P.ndim == 1 else P @ d
     Pn = jnp.max(jnp.abs(P), initial=0.0) if P.ndim == 1 else jnp.max(
         jnp.sum(jnp.abs(P), axis=1), initial=0.0)
     ok = jnp.max(jnp.abs(Pd), initial=0.0) <= tol * Pn * dinf
-    Gn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
-    An = jnp.max(jnp.abs(A), axis=1, initial=0.0)
-    ok &= jnp.all(jnp.where(present, G @ d <= tol * Gn * dinf, True))
-    ok &= jnp.all(jnp.abs(A @ d) <= tol * An * dinf)
-    ok &= jnp.all(jnp.where(ub < jnp.inf, d <= tol * dinf, True))
-    ok &= jnp.all(jnp.where(lb > -jnp.inf, d >= -tol * dinf, True))
     descent = -(q @ d)
     ok &= descent > tol * jnp.max(jnp.abs(q), initial=0.0) * dinf
     curvature = d @ Pd
-    ok &= jnp.isfinite(curvature) & (curvature <= ulp * descent * dinf)
+    # (within the rounding of its own terms it is zero: a dense P's null direction)
+    terms = jnp.abs(d) @ (jnp.abs(P) * jnp.abs(d) if P.ndim == 1 else jnp.abs(P) @ jnp.abs(d))
+    ok &= jnp.isfinite(curvature) & (curvature <= ulp * descent * dinf + 64 * ulp * terms)
+
+    def unblocked(toward, slack, size, scale):
+        """Constraints ``a_i'z <= c_i`` with ``toward = a_i'd``, slack ``c_i - a_i'z`` at
+        ``z``, ``size = |a_i|_inf`` and ``scale = max(|c_i|, |a_i|'|z|)`` (their terms)."""
+        active = slack <= tol * scale
+        return (toward <= ulp * slack * dinf) | (active & (toward <= tol * size * dinf))
+
+    present = h < jnp.inf
+    h0 = jnp.where(present, h, 0.0)
+    Gn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
+    row_terms = jnp.maximum(jnp.abs(h0), jnp.abs(G) @ jnp.abs(z))
+    ok &= jnp.all(jnp.where(present, unblocked(G @ d, h0 - G @ z, Gn, row_terms), True))
+    An = jnp.max(jnp.abs(A), axis=1, initial=0.0)
+    ok &= jnp.all(jnp.abs(A @ d) <= tol * An * dinf)
+    has_ub, has_lb = ub < jnp.inf, lb > -jnp.inf
+    ub0, lb0 = jnp.where(has_ub, ub, 0.0), jnp.where(has_lb, lb, 0.0)
+    one = jnp.ones_like(d)
+    ok &= jnp.all(jnp.where(has_ub, unblocked(d, ub0 - z, one,
+                                              jnp.maximum(jnp.abs(ub0), jnp.abs(z))), True))
+    ok &= jnp.all(jnp.where(has_lb, unblocked(-d, z - lb0, one,
+                                              jnp.maximum(jnp.abs(lb0), jnp.abs(z))), True))
     return ok & (dinf > 0) & jnp.all(jnp.isfinite(d))

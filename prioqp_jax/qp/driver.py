@@ -31,8 +31,9 @@ passes the certificate on the *original* problem (``kkt_residual <= tol``), when
 proves the constraints infeasible (a Farkas ray: feasibility does not depend on ``P``),
 after ``prox_steps`` steps (``MAX_ITER``), or when the steps keep their length along one
 direction that proves the objective unbounded below (``DUAL_INFEASIBLE``: ``P d = 0``,
-``q'd < 0``, no row or bound blocking ``d``, and a curvature ``d'P d`` that cannot stop the
-descent before ``|z|_inf = 1 / ulp``: :func:`prioqp_jax.qp.certificate.unbounded_certificate`).
+``q'd < 0``, and from the step's feasible point neither the curvature ``d'P d`` nor a row
+or bound stops the descent before ``|z|_inf = 1 / ulp``:
+:func:`prioqp_jax.qp.certificate.unbounded_certificate`).
 """
 
 from __future__ import annotations
@@ -152,9 +153,10 @@ def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
         moved = busy & lanes.singular
         move = jnp.max(jnp.abs(lanes.z - st.center), axis=-1)
         ray = (lanes.z - st.center) / jnp.where(move > 0, move, 1.0)[:, None]
-        steady = moved & (st.outer >= 1) & (move >= 0.5 * st.last_move)
+        # (from a point a stage certified: the direction is checked from a feasible point)
+        steady = moved & lanes.converged & (st.outer >= 1) & (move >= 0.5 * st.last_move)
         unbounded = for_lanes(
-            jax.vmap(lambda a: unbounded_certificate(*a[0], a[1])), (data, ray),
+            jax.vmap(lambda a: unbounded_certificate(*a[0], a[1], a[2])), (data, ray, lanes.z),
             jnp.zeros((B,), bool), steady, chunk)
         again = (moved & lanes.converged & ~lanes.infeasible & ~unbounded
                  & (lanes.residual > s.tol) & (move > 0))

@@ -72,9 +72,9 @@ _MESSAGES = {
     QPStatus.DUAL_INFEASIBLE: (
         "the objective is unbounded below on the feasible set (P is singular and q pushes "
         "along a direction the constraints do not block). z holds that direction d, scaled "
-        "to max 1: P d ~ 0, G d <= 0, A d = 0, d within the bounds' recession cone, q'd < 0, "
-        "and along d the objective decreases at least until |z|_inf = 1/ulp. Add bounds or "
-        "rows that block it."
+        "to max 1: P d ~ 0, A d = 0, q'd < 0, and from a feasible point the objective "
+        "decreases along d at least until |z|_inf = 1/ulp (no curvature, row or bound stops "
+        "it before). Add bounds or rows that block it."
     ),
 }
 
