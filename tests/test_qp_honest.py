@@ -185,6 +185,47 @@ def test_infeasible_problems_are_primal_infeasible_with_a_certificate(dtype):
     assert n_inf >= 30 and n_det >= n_inf - 2, (n_inf, n_det)
 
 
+
+def _slab_family(rng, B, width):
+    """``B`` problems (n = 5, m = 6) whose rows hold the slab ``c <= a'z <= c + width``
+    (``|a| = 1``, ``c ~ N(0, 1)``; empty for ``width < 0``) and four loose random rows, each
+    problem's rows scaled by one factor in 1e-3..1e3."""
+    n, m = 5, 6
+    a = rng.normal(size=(B, n))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    scale = 10.0 ** rng.uniform(-3, 3, (B, 1))
+    c = rng.normal(size=B)
+    G = np.concatenate([a[:, None], -a[:, None], rng.normal(size=(B, m - 2, n))], 1)
+    h = np.concatenate([(c + width)[:, None], -c[:, None], rng.uniform(5, 10, (B, m - 2))], 1)
+    return rng.uniform(0.5, 2.0, (B, n)), rng.normal(size=(B, n)), G * scale[:, :, None], \
+        h * scale
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_a_thin_or_barely_empty_slab_gets_an_honest_status(dtype):
+    """A slab of width 1e-12 is feasible: SOLVED. One empty by a wide margin (float64 1e-7,
+    float32 1e-2) is PRIMAL_INFEASIBLE. One empty by less (float64 1e-9, float32 1e-4) may
+    come back MAX_ITER or INACCURATE (a Farkas ray for such a gap needs a residual below
+    sqrt(ulp) of it) or SOLVED when its rows hold to tol (checked here in NumPy float64),
+    but never PRIMAL_INFEASIBLE for a feasible slab or SOLVED with a row off by more."""
+    rng = np.random.default_rng(23)
+    tol = default_tol(dtype)
+    wide, narrow = (1e-7, 1e-9) if dtype == F64 else (1e-2, 1e-4)
+    for width, allowed in ((1e-12, {QPStatus.SOLVED}), (-wide, {QPStatus.PRIMAL_INFEASIBLE}),
+                           (-narrow, {QPStatus.SOLVED, QPStatus.PRIMAL_INFEASIBLE,
+                                      QPStatus.MAX_ITER, QPStatus.INACCURATE})):
+        P, q, G, h = _slab_family(rng, 100, width)
+        sol = solve_qp_batch(*(jnp.asarray(x, dtype) for x in (P, q, G, h)))
+        st = np.asarray(sol.status)
+        assert set(st.tolist()) <= set(allowed), (width, np.unique(st, return_counts=True))
+        z = np.asarray(sol.z, np.float64)
+        Gd, hd = np.asarray(jnp.asarray(G, dtype), np.float64), np.asarray(jnp.asarray(h, dtype),
+                                                                          np.float64)
+        row_scale = np.maximum(np.abs(hd), np.max(np.abs(Gd), axis=2)
+                               * np.max(np.abs(z), axis=1)[:, None])
+        excess = np.max((np.einsum("bij,bj->bi", Gd, z) - hd) / row_scale, axis=1)
+        assert np.all(excess[st == QPStatus.SOLVED] <= tol), (width, excess.max())
+
 def _infeasibility_margin(G, h):
     """``min_z max_i (G_i z - h_i) / |G_i|`` (a linear program): how far from feasible the
     rows are, relative to each row's norm."""
