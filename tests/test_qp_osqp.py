@@ -6,22 +6,28 @@ import numpy as np
 import pytest
 
 from prioqp_jax import QPSolution, QPStatus, solve_qp
-from prioqp_jax.qp import solve_qp_batch
+from prioqp_jax.qp import OSQP_DEFAULT_TOL, solve_qp_batch
 from prioqp_jax.qp.problems import controller_family, dense_family, reference_solve
 
 
-def test_osqp_method_same_result_type_and_close():
+@pytest.mark.parametrize("tol", [1e-8, 1e-6, None])
+def test_osqp_method_same_result_type_close_and_solved_means_tol(tol):
+    """``SOLVED`` promises ``kkt_residual <= tol`` with ``method="osqp"`` too (its ADMM
+    stopping test once let 1.6e-6 pass at ``tol = 1e-6``, and 1e-4 at the default)."""
     rng = np.random.default_rng(0)
     batch = dense_family(rng, 16, 5, 7, diagonal=True)
-    f = jax.jit(jax.vmap(lambda P, q, G, h: solve_qp(P, q, G, h, method="osqp", tol=1e-8)))
+    f = jax.jit(jax.vmap(lambda P, q, G, h: solve_qp(P, q, G, h, method="osqp", tol=tol)))
     sol = f(*map(jnp.asarray, batch[:4]))
     assert isinstance(sol, QPSolution)
     assert sol.z.shape == (16, 5) and sol.y_ineq.shape == (16, 7)
     st = np.asarray(sol.status)
+    promised = OSQP_DEFAULT_TOL[8] if tol is None else tol
+    assert np.all(np.asarray(sol.kkt_residual)[st == QPStatus.SOLVED] <= promised)
     for k in range(16):
         x, ok = reference_solve(batch.P[k], batch.q[k], batch.G[k], batch.h[k])
         assert ok and st[k] == QPStatus.SOLVED
-        np.testing.assert_allclose(sol.z[k], x, atol=1e-4 * max(1, np.abs(x).max()))
+        np.testing.assert_allclose(sol.z[k], x, atol=max(1e-4, 100 * promised)
+                                   * max(1, np.abs(x).max()))
 
 
 def test_osqp_method_nonfinite_and_equalities():

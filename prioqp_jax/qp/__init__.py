@@ -34,7 +34,8 @@ from prioqp_jax.qp.validate import (
     validate_tol,
 )
 
-__all__ = ["QPSolution", "QPStatus", "cold_start", "default_tol", "solve_qp", "solve_qp_batch"]
+__all__ = ["OSQP_DEFAULT_TOL", "QPSolution", "QPStatus", "cold_start", "default_tol", "solve_qp",
+           "solve_qp_batch"]
 
 _METHODS = ("active_set", "osqp")
 
@@ -50,6 +51,9 @@ _CERT_TOL = {8: 1e-9, 4: 1e-4}
 # (1e-13 at the default). float32 keeps the stages' own tests: a Gram-based float32 point
 # can meet its residual while z is 4e-3 off on an ill-conditioned face (stages.py).
 _ACCEPT_FRACTION = {8: 1e-4, 4: 0.0}
+#: ``method="osqp"``'s default ``tol`` by itemsize: what ADMM reaches in its 4,000
+#: iterations on the tests' families (``SOLVED`` promises ``kkt_residual <= tol`` all the same).
+OSQP_DEFAULT_TOL = {8: 1e-4, 4: 1e-2}
 
 
 def _size(dtype) -> int:
@@ -114,8 +118,10 @@ def solve_qp(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
         max_iter: iteration cap (static). Default ``3 k + 20`` with ``k = m + p`` (``+ 2n``
             with bounds), 4000 for osqp.
         tol: what ``SOLVED`` promises: ``kkt_residual <= tol`` (every row, bound and KKT
-            condition relative to its own scale, in the caller's units). Default
-            :func:`default_tol` (1e-9 float64, 1e-4 float32); at most 0.1.
+            condition relative to its own scale, in the caller's units), with either
+            method. Default :func:`default_tol` (1e-9 float64, 1e-4 float32); for
+            ``"osqp"`` ``OSQP_DEFAULT_TOL`` (1e-4 float64, 1e-2 float32: ADMM's accuracy),
+            whose iterations then run to ``tol / 100``. At most 0.1.
 
     Returns:
         :class:`QPSolution` with ``z (n,)``, ``y_ineq (m,) >= 0``, ``y_eq (p,)``,
@@ -147,7 +153,7 @@ def solve_qp(P, q, G=None, h=None, A=None, b=None, *, lb=None, ub=None,
     n, m, p = pb.q.shape[0], pb.G.shape[0], pb.A.shape[0]
     init_arrays = None if init is None else validate_init(init, pb, dtype, batched=False)
     if method == "osqp":
-        tol_o = (1e-6 if _size(dtype) == 8 else 1e-4) if tol is None else validate_tol(tol, dtype)
+        tol_o = OSQP_DEFAULT_TOL[_size(dtype)] if tol is None else validate_tol(tol, dtype)
         it_o = 4000 if max_iter is None else validate_max_iter(max_iter)
         return _solve_osqp(*pb[:8], tol=tol_o, max_iter=it_o, bounds=pb.has_bounds)
     s = solve_settings(dtype, m, p, n, pb.has_bounds, pb.P.ndim == 2, tol, max_iter)

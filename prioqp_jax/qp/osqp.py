@@ -3,8 +3,9 @@
 For comparison and as a fallback; ADMM reaches moderate accuracy only (``tol`` ~ 1e-3..1e-6),
 needs many iterations and is much slower than the active-set method on small dense QPs.
 Bounds enter as rows. ``SOLVED`` needs jaxopt's own convergence flag and the same
-certificate as the active-set method (:func:`prioqp_jax.qp.certificate.kkt_residual`) at
-``100 tol`` (ADMM's stopping test is absolute on scaled residuals).
+certificate as the active-set method (:func:`prioqp_jax.qp.certificate.kkt_residual`
+``<= tol``); ADMM runs to ``tol / ADMM_FACTOR``, since its stopping test is absolute on
+scaled residuals and lands within ``tol`` of the certificate only with room to spare.
 """
 
 from __future__ import annotations
@@ -16,12 +17,13 @@ from prioqp_jax.qp.certificate import kkt_residual
 from prioqp_jax.qp.scaling import bound_rows, inspect
 from prioqp_jax.qp.solution import QPSolution, QPStatus
 
-#: The certificate's tolerance, in units of ``tol``.
-CERT_FACTOR = 100.0
+#: ADMM's stopping tolerance is ``tol / ADMM_FACTOR``.
+ADMM_FACTOR = 100.0
 
 
 def solve_osqp(P, q, G, h, A, b, lb, ub, *, max_iter, tol):
-    """Solve one QP with ``jaxopt.OSQP``; same data as the active-set method."""
+    """Solve one QP with ``jaxopt.OSQP``; same data as the active-set method; ``SOLVED``
+    promises ``kkt_residual <= tol``."""
     from jaxopt import OSQP  # imported lazily: jaxopt is only needed for this method
 
     dtype = q.dtype
@@ -50,7 +52,8 @@ def solve_osqp(P, q, G, h, A, b, lb, ub, *, max_iter, tol):
     # jaxopt's own implicit differentiation is not used: solve_qp wraps every method in the
     # same KKT VJP (prioqp_jax.qp.diff).
     # jaxopt's infeasibility check gives false positives at tight tolerances: off.
-    solver = OSQP(tol=tol, maxiter=max_iter, check_primal_dual_infeasability=False)
+    solver = OSQP(tol=tol / ADMM_FACTOR, maxiter=max_iter,
+                  check_primal_dual_infeasability=False)
     params_eq = (jnp.where(good, A, 0.0), jnp.where(good, b, 0.0)) if p > 0 else None
     out = solver.run(params_obj=(Pm, q_s), params_eq=params_eq, params_ineq=(Gs, hs))
     z = jnp.where(good, out.params.primal, 0.0)
@@ -71,7 +74,7 @@ def solve_osqp(P, q, G, h, A, b, lb, ub, *, max_iter, tol):
         ~insp.finite, QPStatus.NONFINITE_INPUT,
         jnp.where(~insp.convex, QPStatus.NOT_CONVEX,
                   jnp.where(insp.trivially_infeasible, QPStatus.PRIMAL_INFEASIBLE,
-                            jnp.where((st == 1) & (res <= CERT_FACTOR * tol), QPStatus.SOLVED,
+                            jnp.where((st == 1) & (res <= tol), QPStatus.SOLVED,
                                       jnp.where(st == 1, QPStatus.INACCURATE,
                                                 QPStatus.MAX_ITER)))),
     ).astype(jnp.int32)
