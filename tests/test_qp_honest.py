@@ -389,6 +389,30 @@ def test_a_small_curvature_or_a_far_row_is_bounded_not_dual_infeasible(dtype):
 
 
 
+def test_a_variable_with_small_terms_must_be_stationary_to_be_solved():
+    """``P = diag(1, s)``, ``q = (1, s)``, ``z_1 <= 10``: ``z = (-1, -1)`` whatever ``s``. At
+    ``z = (-1, 0)`` stationarity is off by ``s`` -- within ``tol`` of the largest terms (1)
+    for ``s = 1e-12``, but all of ``z_2``'s own; such a point was once SOLVED (the proximal
+    steps for ``s = 1e-12`` reach ``z_2 = -2e-6``). ``kkt_residual`` measures each
+    component against its own terms (down to rounding of the largest), so ``SOLVED`` means
+    ``z_2 = -1``; at every scale of the objective."""
+    from prioqp_jax.qp.certificate import kkt_residual
+
+    G, h = jnp.array([[1.0, 0.0]]), jnp.array([10.0])
+    none, no_bound = (jnp.zeros((0, 2)), jnp.zeros((0,))), jnp.full((2,), jnp.inf)
+    for scale in (1e-100, 1.0, 1e100):
+        for small in (1e-12, 1e-10):
+            P, q = jnp.array([1.0, small]) * scale, jnp.array([1.0, small]) * scale
+            zero = jnp.zeros(2)
+            res = kkt_residual(P, q, G, h, *none, -no_bound, no_bound, jnp.array([-1.0, 0.0]),
+                               jnp.zeros(1), jnp.zeros(0), zero, zero)
+            assert float(res) >= 0.5, (scale, small, res)
+            sol = _one(P, q, G, h)
+            if int(sol.status) == QPStatus.SOLVED:
+                np.testing.assert_allclose(sol.z, [-1.0, -1.0], rtol=1e-6)
+            assert small == 1e-12 or int(sol.status) == QPStatus.SOLVED, (scale, small, sol)
+
+
 def test_a_random_unbounded_family_is_dual_infeasible():
     """The converse of the test above: objectives that are unbounded below (rank-deficient
     dense or singular diagonal ``P``, ``q'd < 0`` along a null direction ``d``, rows that

@@ -46,16 +46,24 @@ def kkt_residual(P, q, G, h, A, b, lb, ub, z, y_ineq, y_eq, y_lb, y_ub, *, bound
         Pz_terms = jnp.abs(P) @ jnp.abs(z)
     Gn = jnp.max(jnp.abs(G), axis=1, initial=0.0)
     stat = Pz + q + G.T @ y_ineq
+    # each stationarity component against its own terms too, once it is above the rounding
+    # of the largest terms (a variable whose terms are all small against the others' must
+    # still be stationary: P = diag(1, 1e-12), q = (1, 1e-12) at z_2 = 0 is off by 1e-12
+    # against a scale of 1, by 100 % of its own terms; a slack that should be 0 and is
+    # 1e-8 in float32 is rounding)
+    stat_terms = Pz_terms + jnp.abs(q) + jnp.abs(G).T @ jnp.abs(y_ineq)
     scale = jnp.maximum(jnp.max(Pz_terms, initial=0.0), jnp.max(jnp.abs(q), initial=0.0))
     scale = jnp.maximum(scale, jnp.max(Gn * jnp.abs(y_ineq), initial=0.0))
     parts = []
     if A.shape[0]:
         An = jnp.max(jnp.abs(A), axis=1, initial=0.0)
         stat = stat + A.T @ y_eq
+        stat_terms = stat_terms + jnp.abs(A).T @ jnp.abs(y_eq)
         scale = jnp.maximum(scale, jnp.max(An * jnp.abs(y_eq), initial=0.0))
         parts.append(_ratio(jnp.abs(A @ z - b), jnp.maximum(jnp.abs(b), An * zinf)))
     if bounds:
         stat = stat + y_ub - y_lb
+        stat_terms = stat_terms + jnp.abs(y_ub) + jnp.abs(y_lb)
         scale = jnp.maximum(scale, jnp.maximum(jnp.max(jnp.abs(y_ub), initial=0.0),
                                                jnp.max(jnp.abs(y_lb), initial=0.0)))
     # rows: violation, complementarity (the smaller of the relative slack and the relative
@@ -79,6 +87,8 @@ def kkt_residual(P, q, G, h, A, b, lb, ub, z, y_ineq, y_eq, y_lb, y_ub, *, bound
                               jnp.where(y != 0, jnp.minimum(jnp.abs(mu), jnp.abs(sl)), 0.0))
             parts.append(jnp.where(has, val, jnp.where(y != 0, jnp.inf, 0.0)))
     parts.append(_ratio(jnp.max(jnp.abs(stat), initial=0.0), scale)[None])
+    rounding = jnp.abs(stat) <= 64 * jnp.finfo(stat.dtype).eps * scale
+    parts.append(jnp.where(rounding, 0.0, _ratio(jnp.abs(stat), stat_terms)))
     res = _max(jnp.concatenate(parts))
     return jnp.where(jnp.all(jnp.isfinite(z)), res, jnp.inf)
 

@@ -95,8 +95,10 @@ class QPSolution(NamedTuple):
             the caller's units (what ``SOLVED`` is checked against, ``<= tol``): each row's
             violation over ``max(|h_i|, |G_i|_inf |z|_inf)``, each bound's over
             ``max(|bound|, |z|_inf)``, stationarity
-            ``|Pz + q + G'y + A'y_eq + y_ub - y_lb|_inf`` over the largest of its terms,
-            and complementarity (the smaller of a row's relative slack and its multiplier
+            ``|Pz + q + G'y + A'y_eq + y_ub - y_lb|_inf`` over the largest of its terms and
+            each of its components over the sum of that component's own terms' magnitudes
+            (unless it is within ``64 ulp`` of the largest terms: rounding), and
+            complementarity (the smaller of a row's relative slack and its multiplier
             relative to the stationarity scale). ``inf`` when it cannot be evaluated.
 
     Stationarity: ``P z + q + G' y_ineq + A' y_eq + y_ub - y_lb = 0``. Under ``vmap`` every
