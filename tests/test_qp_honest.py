@@ -185,7 +185,6 @@ def test_infeasible_problems_are_primal_infeasible_with_a_certificate(dtype):
     assert n_inf >= 30 and n_det >= n_inf - 2, (n_inf, n_det)
 
 
-
 def _slab_family(rng, B, width):
     """``B`` problems (n = 5, m = 6) whose rows hold the slab ``c <= a'z <= c + width``
     (``|a| = 1``, ``c ~ N(0, 1)``; empty for ``width < 0``) and four loose random rows, each
@@ -218,13 +217,11 @@ def test_a_thin_or_barely_empty_slab_gets_an_honest_status(dtype):
         sol = solve_qp_batch(*(jnp.asarray(x, dtype) for x in (P, q, G, h)))
         st = np.asarray(sol.status)
         assert set(st.tolist()) <= set(allowed), (width, np.unique(st, return_counts=True))
-        z = np.asarray(sol.z, np.float64)
-        Gd, hd = np.asarray(jnp.asarray(G, dtype), np.float64), np.asarray(jnp.asarray(h, dtype),
-                                                                          np.float64)
-        row_scale = np.maximum(np.abs(hd), np.max(np.abs(Gd), axis=2)
-                               * np.max(np.abs(z), axis=1)[:, None])
-        excess = np.max((np.einsum("bij,bj->bi", Gd, z) - hd) / row_scale, axis=1)
-        assert np.all(excess[st == QPStatus.SOLVED] <= tol), (width, excess.max())
+        # (the rows as the solver saw them, in dtype)
+        Gd, hd = jnp.asarray(G, dtype), jnp.asarray(h, dtype)
+        for k in np.flatnonzero(st == QPStatus.SOLVED):
+            assert _violation(Gd[k], hd[k], sol.z[k]) <= tol, (width, k)
+
 
 def _infeasibility_margin(G, h):
     """``min_z max_i (G_i z - h_i) / |G_i|`` (a linear program): how far from feasible the
@@ -348,7 +345,7 @@ def test_an_objective_unbounded_below_is_dual_infeasible():
             assert np.all(d[np.isfinite(np.asarray(lb))] >= -1e-8)
 
 
-@pytest.mark.parametrize("dtype", [F32, F64], ids=["float32", "float64"])
+@pytest.mark.parametrize("dtype", DTYPES)
 def test_a_small_curvature_or_a_far_row_is_bounded_not_dual_infeasible(dtype):
     """Two bounded problems whose proximal steps move along ``e_2`` by about one unit each,
     and which were once returned as unbounded along it:
@@ -386,7 +383,6 @@ def test_a_small_curvature_or_a_far_row_is_bounded_not_dual_infeasible(dtype):
         assert int(sol.status) != QPStatus.DUAL_INFEASIBLE, sol
         if int(sol.status) == QPStatus.SOLVED:
             np.testing.assert_allclose(sol.z, [-1.0, 2e9], rtol=1e-6)
-
 
 
 def test_a_variable_with_small_terms_must_be_stationary_to_be_solved():
