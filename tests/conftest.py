@@ -25,6 +25,9 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 2**30))  # LRU, 
 # (2 cores, 2026-12-19). A long rollout runs slower (the 30,000-step hexagon 64 s instead
 # of 21 s after compiling), but compilation is most of the suite. The tests check answers,
 # not speed; the benchmarks time XLA's defaults. PRIOQP_TEST_XLA_DEFAULTS=1 tests those.
+# Each program's LLVM module is compiled whole: with both cores busy with test workers the
+# default split for parallel code generation only adds work (a solve_qp program, batch
+# 300, n = 8, m = 12: 5.4 s of CPU instead of 6.2 s, four alternating runs, 2026-12-21).
 # Appended to the environment, so the tests' subprocesses compile the same way; tests that
 # need two host devices add their flag to these.
 from compile_flags import FAST_COMPILE_FLAGS  # noqa: E402
