@@ -485,6 +485,40 @@ def test_an_inactive_speed_limit_leaves_the_control_unchanged(dtype):
         np.testing.assert_allclose(out.u, free.u, rtol=rtol, atol=rtol * speed, err_msg=str(limit))
 
 
+_OPEN_F32_LIMITS = pytest.mark.xfail(strict=True, reason=(
+    "known: kkt_residual measures rows and bounds against |z|_inf, so in float32 a speed "
+    "limit beside slacks of 1e4 can be SOLVED beyond itself (README, 'What a status "
+    "promises'); measuring bounds at their own scale flags 1e-13 roundings on bounds of 0 "
+    "(Maros-Meszaros LOTSCHD) and needs a per-variable rounding allowance"))
+
+
+@pytest.mark.parametrize("dtype", [pytest.param(F32, marks=_OPEN_F32_LIMITS),
+                                   pytest.param(F64, marks=pytest.mark.slow)])
+def test_a_solved_speed_limit_holds_at_its_own_scale(dtype):
+    """Controller QPs whose speed limits are bounds: every SOLVED input is within its limit
+    to tol relative to the limit itself, however large the slacks of the same point. Holds
+    in float64; in float32 a point with a slack of 1.6e4 is SOLVED with an input of -1.22
+    under a limit of 0.089 (an open bug, marked xfail: strict, so it fails once fixed)."""
+    from prioqp_jax.qp.problems import controller_family
+
+    N, M, B = 6, 4, 2000
+    P, q, G, h, _, _ = controller_family(np.random.default_rng(0), B, N, M, speed_limits=True)
+    nu, n = 2 * N, P.shape[1]
+    rows = G.shape[1] - 2 * nu  # the speed-limit rows become bounds on the inputs
+    vmax = np.broadcast_to(h[:, -1:], (B, nu))
+    lb = np.concatenate([-vmax, np.full((B, n - nu), -np.inf)], axis=1)
+    ub = np.concatenate([vmax, np.full((B, n - nu), np.inf)], axis=1)
+    args = [jnp.asarray(x, dtype) for x in (P, q, G[:, :rows], h[:, :rows], lb, ub)]
+    sol = solve_qp_batch(*args[:4], lb=args[4], ub=args[5])
+    solved = np.asarray(sol.status) == QPStatus.SOLVED
+    assert solved.mean() > 0.8
+    z = np.asarray(sol.z, np.float64)[solved, :nu]
+    limit = np.asarray(args[5], np.float64)[solved, :nu]  # the limit as the solver saw it
+    over = np.maximum(np.abs(z) - limit, 0.0) / np.maximum(limit, np.abs(z))
+    assert over.max() <= default_tol(dtype), (over.max(), np.unravel_index(over.argmax(),
+                                                                           over.shape))
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_an_arena_smaller_than_the_team_is_primal_infeasible(dtype):
     """Hard arena rows no admissible input can satisfy (robots 2 units outside a 0.2-wide
