@@ -485,20 +485,12 @@ def test_an_inactive_speed_limit_leaves_the_control_unchanged(dtype):
         np.testing.assert_allclose(out.u, free.u, rtol=rtol, atol=rtol * speed, err_msg=str(limit))
 
 
-_OPEN_F32_LIMITS = pytest.mark.xfail(strict=True, reason=(
-    "known: kkt_residual measures rows and bounds against |z|_inf, so in float32 a speed "
-    "limit beside slacks of 1e4 can be SOLVED beyond itself (README, 'What a status "
-    "promises'); measuring bounds at their own scale flags 1e-13 roundings on bounds of 0 "
-    "(Maros-Meszaros LOTSCHD) and needs a per-variable rounding allowance"))
-
-
-@pytest.mark.parametrize("dtype", [pytest.param(F32, marks=_OPEN_F32_LIMITS),
-                                   pytest.param(F64, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("dtype", [F32, pytest.param(F64, marks=pytest.mark.slow)])
 def test_a_solved_speed_limit_holds_at_its_own_scale(dtype):
     """Controller QPs whose speed limits are bounds: every SOLVED input is within its limit
-    to tol relative to the limit itself, however large the slacks of the same point. Holds
-    in float64; in float32 a point with a slack of 1.6e4 is SOLVED with an input of -1.22
-    under a limit of 0.089 (an open bug, marked xfail: strict, so it fails once fixed)."""
+    to tol relative to the limit itself, however large the slacks of the same point (once
+    measured against |z|_inf, a float32 point with a slack of 1.6e4 was SOLVED with an input
+    of -1.22 under a limit of 0.089)."""
     from prioqp_jax.qp.problems import controller_family
 
     N, M, B = 6, 4, 2000

@@ -32,6 +32,10 @@ def _max(x):
 def kkt_residual(P, q, G, h, A, b, lb, ub, z, y_ineq, y_eq, y_lb, y_ub, *, bounds=True):
     """The largest relative KKT violation of ``(z, y)`` (``QPSolution.kkt_residual``).
 
+    A row's violation is measured against ``max(|h_i|, |G_i|_inf |z|_inf)``, a bound's
+    against its own scale ``max(|lb_j|, |z_j|)`` (``ub`` alike), complementarity and
+    stationarity against the terms' magnitudes (see the comments below).
+
     Rows with ``h = +inf`` and infinite bounds are absent. Args are one problem's data
     (``P (n,)`` or ``(n, n)``, ``q (n,)``, ``G (m, n)``, ``h (m,)``, ``A (p, n)``, ``b (p,)``,
     ``lb, ub (n,)``) and its point and multipliers; ``bounds=False`` (static) skips the
@@ -81,9 +85,13 @@ def kkt_residual(P, q, G, h, A, b, lb, ub, z, y_ineq, y_eq, y_lb, y_ub, *, bound
         for bound, y, sign in ((ub, y_ub, 1.0), (lb, y_lb, -1.0)):
             has = jnp.abs(bound) < jnp.inf
             b0 = jnp.where(has, bound, 0.0)
-            sl = _ratio(sign * (b0 - z), jnp.maximum(jnp.abs(b0), zinf))
+            gap = sign * (b0 - z)
+            sl = _ratio(gap, jnp.maximum(jnp.abs(b0), zinf))
+            # a violation against the bound's own scale: |z|_inf may be a slack of 1e4
+            # while the bound is a speed limit of 0.06
+            over = _ratio(jnp.maximum(-gap, 0.0), jnp.maximum(jnp.abs(b0), jnp.abs(z)))
             mu = _ratio(y, scale)
-            val = jnp.maximum(jnp.maximum(-sl, -mu),
+            val = jnp.maximum(jnp.maximum(over, -mu),
                               jnp.where(y != 0, jnp.minimum(jnp.abs(mu), jnp.abs(sl)), 0.0))
             parts.append(jnp.where(has, val, jnp.where(y != 0, jnp.inf, 0.0)))
     parts.append(_ratio(jnp.max(jnp.abs(stat), initial=0.0), scale)[None])

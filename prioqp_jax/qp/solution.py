@@ -15,7 +15,8 @@ class QPStatus(enum.IntEnum):
     Use :meth:`QPStatus.message` for a human-readable explanation and a suggested fix.
     Only ``SOLVED`` promises a point: every row and bound satisfied, and the KKT
     conditions holding, to ``tol`` relative to their own scale in the caller's units
-    (``QPSolution.kkt_residual <= tol``, checked on the returned point).
+    (``QPSolution.kkt_residual <= tol``, checked on the returned point; a bound's scale is
+    ``max(|ub_j|, |z_j|)``, a row's ``max(|h_i|, |G_i|_inf |z|_inf)``).
     """
 
     SOLVED = 0

@@ -242,6 +242,11 @@ def _result(data: LaneData, insp: Inspection, sq: ScaledQP, zt, w, mu_hi, mu_lo,
                                      jnp.int32))
     p, m, n = data.A.shape[0], data.G.shape[0], data.q.shape[0]
     y_ineq, y_eq, ylb, yub = split_rows(r, p, m, n, cfg.bound_rows)
+    # a variable whose bound is in the face and that rounding (unscaling, the proximal
+    # centres) put beyond it sits on it: the bound's own scale would count an ulp of 1e-13
+    # beyond a bound of 0 as a violation of 100 %
+    r = r._replace(z=jnp.where((ylb > 0) & (r.z < data.lb) & ~ray, data.lb,
+                               jnp.where((yub > 0) & (r.z > data.ub) & ~ray, data.ub, r.z)))
     residual = kkt_residual(data.P, data.q, data.G, data.h, data.A, data.b, data.lb, data.ub,
                             r.z, y_ineq, y_eq, ylb, yub, bounds=cfg.box or cfg.bound_rows)
     farkas = run_if(ray, lambda: farkas_certificate(data.G, data.h, data.A, data.b, data.lb,
