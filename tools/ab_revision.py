@@ -105,10 +105,9 @@ def ab_montecarlo(old, args) -> dict:
         fns[k] = (lambda f=f, scen=scen: f(scen))
     out = {k: jax.block_until_ready(f()) for k, f in fns.items()}  # (compiles)
     xT = {k: np.asarray(v.x[:, -1], np.float64) for k, v in out.items()}
+    apart = np.max(np.abs(xT["rev"] - xT["tree"]), axis=1)  # per team
     check = dict(failed_steps={k: int(np.sum(np.asarray(v.failed_steps))) for k, v in out.items()},
-                 max_abs_dxT=float(np.max(np.abs(xT["rev"] - xT["tree"]))),
-                 teams_apart_1e_6=int(np.sum(np.max(np.abs(xT["rev"] - xT["tree"]), axis=1)
-                                             > 1e-6)))
+                 max_abs_dxT=float(np.max(apart)), teams_apart_1e_6=int(np.sum(apart > 1e-6)))
     print("answers:", check)
     times = alternating_rounds(fns, args.rounds)
     ratio = np.array(times["tree"]) / np.array(times["rev"])

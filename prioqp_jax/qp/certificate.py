@@ -87,8 +87,9 @@ def kkt_residual(P, q, G, h, A, b, lb, ub, z, y_ineq, y_eq, y_lb, y_ub, *, bound
             b0 = jnp.where(has, bound, 0.0)
             gap = sign * (b0 - z)
             sl = _ratio(gap, jnp.maximum(jnp.abs(b0), zinf))
-            # a violation against the bound's own scale: |z|_inf may be a slack of 1e4
-            # while the bound is a speed limit of 0.06
+            # a violation against the bound's own scale (|z|_inf may be a slack of 1e4
+            # while the bound is a speed limit of 0.06); complementarity, like the rows',
+            # against the point's
             over = _ratio(jnp.maximum(-gap, 0.0), jnp.maximum(jnp.abs(b0), jnp.abs(z)))
             mu = _ratio(y, scale)
             val = jnp.maximum(jnp.maximum(over, -mu),

@@ -94,8 +94,9 @@ class QPSolution(NamedTuple):
             plus proximal outer steps.
         kkt_residual: scalar, the largest relative KKT violation of the returned point in
             the caller's units (what ``SOLVED`` is checked against, ``<= tol``): each row's
-            violation over ``max(|h_i|, |G_i|_inf |z|_inf)``, each bound's over
-            ``max(|bound|, |z|_inf)``, stationarity
+            violation over ``max(|h_i|, |G_i|_inf |z|_inf)``, each bound's over its own
+            scale ``max(|bound|, |z_j|)`` (its complementarity over ``max(|bound|,
+            |z|_inf)``), stationarity
             ``|Pz + q + G'y + A'y_eq + y_ub - y_lb|_inf`` over the largest of its terms and
             each of its components over the sum of that component's own terms' magnitudes
             (unless it is within ``64 ulp`` of the largest terms: rounding), and
