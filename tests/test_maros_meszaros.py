@@ -19,8 +19,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 pytestmark = pytest.mark.skipif(not (DATA / "optcosts.json").is_file(),
                                 reason=f"Maros-Meszaros data not found at {DATA}")
 
-# n <= 15 variables and <= 30 inequality rows: padded to one shape, one compiled program
-N, M, P_EQ = 15, 30, 8
+# n <= 32 variables, <= 30 inequality and <= 8 equality rows (the 16 smallest problems,
+# QAFIRO the largest): padded to one shape, one compiled program
+N, M, P_EQ = 32, 30, 8
 
 
 def _padded(pb):
@@ -51,7 +52,7 @@ def test_small_problems_are_solved_at_the_published_objective():
     problems = [load(f) for f in sorted(DATA.glob("*.npz"))]
     small = [pb for pb in problems if pb["q"].shape[0] <= N and pb["G"].shape[0] <= M
              and pb["A"].shape[0] <= P_EQ]
-    assert len(small) >= 14, [pb["name"] for pb in small]
+    assert len(small) >= 16, [pb["name"] for pb in small]
     data = [jnp.asarray(np.stack(x)) for x in zip(*map(_padded, small), strict=True)]
     sol = jax.jit(jax.vmap(lambda P, q, G, h, A, b, lb, ub: solve_qp(
         P, q, G, h, A, b, lb=lb, ub=ub)))(*data)

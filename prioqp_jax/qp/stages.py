@@ -74,6 +74,10 @@ ILL_CONDITIONED_FACE = 100.0
 #: problems of the controller family with l in [1e-6, 0.5], 4 passes bring every point
 #: within 1e-4 of DAQP's, as 8 do; 2 or 3 leave two of them 1e-3 away.
 CERTIFIED_FACE_PASSES = 4
+#: A variable beyond a bound by at most this many ulp of ``max(|bound|, |z|_inf)`` is
+#: returned on the bound (rounding; see :func:`_result`). Maros-Meszaros QAFIRO ends with a
+#: variable at -2.6e-16 below a bound of 0 without a multiplier (0.12 ulp of |z|_inf = 10).
+SNAP_ULPS = 4.0
 
 
 class Stage(enum.IntEnum):
@@ -242,11 +246,19 @@ def _result(data: LaneData, insp: Inspection, sq: ScaledQP, zt, w, mu_hi, mu_lo,
                                      jnp.int32))
     p, m, n = data.A.shape[0], data.G.shape[0], data.q.shape[0]
     y_ineq, y_eq, ylb, yub = split_rows(r, p, m, n, cfg.bound_rows)
-    # a variable whose bound is in the face and that rounding (unscaling, the proximal
-    # centres) put beyond it sits on it: the bound's own scale would count an ulp of 1e-13
-    # beyond a bound of 0 as a violation of 100 %
-    r = r._replace(z=jnp.where((ylb > 0) & (r.z < data.lb) & ~ray, data.lb,
-                               jnp.where((yub > 0) & (r.z > data.ub) & ~ray, data.ub, r.z)))
+    # A variable that rounding (unscaling, the proximal centres) put beyond a bound sits
+    # on it: the bound's own scale would count 1e-13 beyond a bound of 0 as a violation of
+    # 100 %. That is a bound of its face (a positive multiplier), or one it passes by at
+    # most SNAP_ULPS ulp of the bound's or the point's size (a degenerate variable at a
+    # bound of 0 without a multiplier). The point is then checked as it is returned.
+    zinf = jnp.max(jnp.abs(r.z), initial=0.0)
+
+    def near(gap, bound):
+        return gap <= SNAP_ULPS * jnp.finfo(r.z.dtype).eps * jnp.maximum(jnp.abs(bound), zinf)
+
+    low = (r.z < data.lb) & ((ylb > 0) | near(data.lb - r.z, data.lb)) & ~ray
+    high = (r.z > data.ub) & ((yub > 0) | near(r.z - data.ub, data.ub)) & ~ray
+    r = r._replace(z=jnp.where(low, data.lb, jnp.where(high, data.ub, r.z)))
     residual = kkt_residual(data.P, data.q, data.G, data.h, data.A, data.b, data.lb, data.ub,
                             r.z, y_ineq, y_eq, ylb, yub, bounds=cfg.box or cfg.bound_rows)
     farkas = run_if(ray, lambda: farkas_certificate(data.G, data.h, data.A, data.b, data.lb,
