@@ -77,6 +77,9 @@ CERTIFIED_FACE_PASSES = 4
 #: A variable beyond a bound by at most this many ulp of ``max(|bound|, |z|_inf)`` is
 #: returned on the bound (rounding; see :func:`_result`). Maros-Meszaros QAFIRO ends with a
 #: variable at -2.6e-16 below a bound of 0 without a multiplier (0.12 ulp of |z|_inf = 10).
+#: Not more: at 64, float32 controller QPs whose slacks are ~1e4 had inputs moved onto a
+#: speed limit of 0.17 and certified at wrong points (Maros-Meszaros QPCBLEND, 37 ulp off a
+#: bound of 0, stays INACCURATE).
 SNAP_ULPS = 4.0
 
 
