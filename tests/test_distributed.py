@@ -78,6 +78,36 @@ def test_pad_to_multiple():
     assert B == 5 and same["a"].shape == (5,)
 
 
+LAPACK_SCRIPT = textwrap.dedent(
+    """
+    import jax
+    import jax.numpy as jnp
+    from prioqp_jax.qp.linalg import cho_solve, cholesky
+
+    M = jnp.eye(64)
+    print(jax.device_count(), jax.jit(lambda M: cho_solve(cholesky(M), M[0]))
+          .lower(M).as_text().count("lapack_"))
+    """
+)
+
+
+@pytest.mark.parametrize("devices", [1, 2])
+def test_several_cpu_devices_use_no_lapack_kernels(devices):
+    """Two CPU devices' programs in batched LAPACK calls at once can deadlock in XLA's CPU
+    runtime (the closed-loop benchmark's 6 robots and 16 tasks on 2 forced host devices
+    hung in its first rollout): with several CPU devices the face factorizations are the
+    loops at every size, with one device LAPACK's from 24 and 48 rows."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+               + f" --xla_force_host_platform_device_count={devices}")
+    out = subprocess.run([sys.executable, "-c", LAPACK_SCRIPT], env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    count, lapack_calls = map(int, out.stdout.split())
+    assert count == devices
+    assert (lapack_calls > 0) == (devices == 1)
+
+
 def _free_port() -> int:
     import socket
 

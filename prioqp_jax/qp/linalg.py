@@ -8,6 +8,13 @@ the Cholesky factor, and from ``LAPACK_SOLVE_MIN`` rows its triangular solves, a
 batched LAPACK calls instead (``benchmarks/linalg_kernels.py``, batches of 256 and 4,096:
 at 24 rows LAPACK's factor is 1.4-9.6x faster than the loop, at 80 rows 5-16x; its
 solves 1.1-1.9x at 48 rows; below those sizes the loop is as fast or faster on 256).
+
+In a process with several CPU devices the loops are used at every size: two devices'
+programs running at once in batched LAPACK calls can deadlock in XLA's CPU runtime (both
+kernels wait for the shared intra-op thread pool; seen with the closed-loop benchmark's
+6 robots and 16 tasks, 2 forced host devices, jax 0.10.2;
+``--xla_cpu_multi_thread_eigen=false`` does not prevent it). The safeguarded stage's QR
+and a dense Hessian's factorization in :mod:`prioqp_jax.qp.scaling` remain LAPACK calls.
 """
 
 from __future__ import annotations
@@ -24,19 +31,26 @@ LAPACK_CHOLESKY_MIN = 24
 LAPACK_SOLVE_MIN = 48
 
 
+def lapack_allowed() -> bool:
+    """False in a process with several CPU devices (see the module docstring), where the
+    loops stand in for LAPACK at every size. Read when a program is traced."""
+    return not (jax.default_backend() == "cpu" and jax.local_device_count() > 1)
+
+
 def cholesky(M: jax.Array) -> jax.Array:
     """Lower Cholesky factor of a small SPD matrix ``M (k, k)``: :func:`cholesky_loop`, or
-    LAPACK's from ``LAPACK_CHOLESKY_MIN`` rows. A matrix that is not positive definite
-    gives NaN entries."""
-    if M.shape[-1] >= LAPACK_CHOLESKY_MIN:
+    LAPACK's from ``LAPACK_CHOLESKY_MIN`` rows (unless :func:`lapack_allowed` says no). A
+    matrix that is not positive definite gives NaN entries."""
+    if M.shape[-1] >= LAPACK_CHOLESKY_MIN and lapack_allowed():
         return cholesky_lapack(M)
     return cholesky_loop(M)
 
 
 def cho_solve(L: jax.Array, r: jax.Array) -> jax.Array:
     """Solve ``L L' x = r`` for ``L (k, k)`` lower triangular, ``r (k,)``:
-    :func:`cho_solve_loop`, or LAPACK's from ``LAPACK_SOLVE_MIN`` rows."""
-    if L.shape[-1] >= LAPACK_SOLVE_MIN:
+    :func:`cho_solve_loop`, or LAPACK's from ``LAPACK_SOLVE_MIN`` rows (unless
+    :func:`lapack_allowed` says no)."""
+    if L.shape[-1] >= LAPACK_SOLVE_MIN and lapack_allowed():
         return cho_solve_lapack(L, r)
     return cho_solve_loop(L, r)
 
