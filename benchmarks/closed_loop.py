@@ -19,10 +19,13 @@ compiled rollout) next to a matrix multiply measured in the same run.
 Before timing, every peer's final states are checked against ours (OSQP and qpax to their
 accuracy). Writes OUT/closed_loop.json and OUT/closed_loop.png.
 
-    python benchmarks/closed_loop.py [--quick] [--host-devices 2] [--out results/benchmarks]
+    python benchmarks/closed_loop.py [--quick] [--host-devices N] [--out results/benchmarks]
 
-``--host-devices 2`` splits the teams over two forced CPU devices (one per core,
-`prioqp_jax.distributed`); without it one device runs with XLA's intra-op threads.
+The teams are split over one forced CPU device per core (`prioqp_jax.distributed`: each
+device rolls out its slice as its own program); ``--host-devices 1`` runs one device with
+XLA's intra-op threads on all cores instead. On 2 cores, batch 65,536, one device per core
+ran the full rollout 1.6x (float64) to 2.0x (float32) as fast as one device, and the
+rows-only rollout at the same rate (`benchmarks/RESULTS_closed_loop.md`).
 """
 
 from __future__ import annotations
@@ -37,9 +40,16 @@ from dataclasses import replace
 from pathlib import Path
 
 
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # (not on every platform)
+        return os.cpu_count() or 1
+
+
 def _host_devices(argv) -> int:
-    """``--host-devices N`` from the command line (read before jax is imported: XLA takes
-    the number of CPU devices from XLA_FLAGS at start-up)."""
+    """``--host-devices N`` from the command line, by default one per core (read before
+    jax is imported: XLA takes the number of CPU devices from XLA_FLAGS at start-up)."""
     for i, a in enumerate(argv):
         if a.startswith("--host-devices"):
             value = a.split("=", 1)[1] if "=" in a else (argv[i + 1] if i + 1 < len(argv) else "")
@@ -48,11 +58,12 @@ def _host_devices(argv) -> int:
             except ValueError:
                 raise SystemExit(f"closed_loop.py: error: --host-devices must be an integer, "
                                  f"got {value!r}") from None
-    return 1
+    return _cores()
 
 
 HOST_DEVICES = _host_devices(sys.argv[1:]) if __name__ == "__main__" else 1
-if HOST_DEVICES > 1:
+if HOST_DEVICES > 1 and "xla_force_host_platform_device_count" not in os.environ.get(
+        "XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
                                f"device_count={HOST_DEVICES}").strip()
 
@@ -250,7 +261,8 @@ def time_call(fn_place, arg, reps: int):
     try:
         ca = compiled.cost_analysis()
         ca = ca[0] if isinstance(ca, list) else ca
-        flops = float(ca.get("flops", 0.0)) or None
+        # (the cost of one device's program: a sharded rollout runs one per device)
+        flops = float(ca.get("flops", 0.0)) * len(jax.devices()) or None
     except Exception:  # cost analysis is best-effort, backend dependent
         pass
     return out, compile_s, best, flops
@@ -276,8 +288,9 @@ def main(argv=None) -> int:
     ap.add_argument("--batches", type=str, default=None, help="comma list, e.g. 1,64,1024")
     ap.add_argument("--solvers", type=str,
                     default="ours,rows-only,ours+osqp,ours+qpax,numpy+osqp")
-    ap.add_argument("--host-devices", type=int, default=1,
-                    help="split the teams over N forced CPU devices (one per core)")
+    ap.add_argument("--host-devices", type=int, default=HOST_DEVICES,
+                    help="split the teams over N forced CPU devices (default: one per "
+                         "core; 1: one device with XLA's intra-op threads on all cores)")
     ap.add_argument("--dtypes", type=str, default="float32,float64")
     ap.add_argument("--scaling-n", type=str, default=None, help="comma list of robot counts")
     ap.add_argument("--scaling-m", type=str, default=None, help="comma list of task counts")
