@@ -22,10 +22,12 @@ accuracy). Writes OUT/closed_loop.json and OUT/closed_loop.png.
     python benchmarks/closed_loop.py [--quick] [--host-devices N] [--out results/benchmarks]
 
 The teams are split over one forced CPU device per core (`prioqp_jax.distributed`: each
-device rolls out its slice as its own program); ``--host-devices 1`` runs one device with
-XLA's intra-op threads on all cores instead. On 2 cores, batch 65,536, one device per core
-ran the full rollout 1.6x (float64) to 2.0x (float32) as fast as one device, and the
-rows-only rollout at the same rate (`benchmarks/RESULTS_closed_loop.md`).
+device rolls out its slice as its own program; a batch that is not a multiple of the
+device count, such as 1, runs on one device); ``--host-devices 1`` runs one device with
+XLA's intra-op threads on all cores instead. On 2 cores one device per core ran our
+rollout 1.03x-2.9x as fast as one device (two alternating rounds, batches 4,096 and
+65,536, float32 and float64) and the rows-only rollout at the same rate
+(`benchmarks/RESULTS_closed_loop.md`).
 """
 
 from __future__ import annotations
@@ -122,10 +124,17 @@ def scaling_batch(N: int, M: int, B: int, dtype, key):
     return (*share_common_leaves(batch), ctrl)
 
 
-def rollout_fn(controller: ControllerConfig, steps: int, solver: str, in_axes=0):
-    """A jitted batched rollout returning final states and the failed-step count
-    (``in_axes``: which scenario leaves are batched, from `share_common_leaves`)."""
-    if solver == "ours" and len(jax.devices()) > 1:
+def sharded(batch: int) -> bool:
+    """Whether a batch is split over the devices: with several, and a multiple of their
+    count (a single team runs on one device)."""
+    return len(jax.devices()) > 1 and batch % len(jax.devices()) == 0
+
+
+def rollout_fn(controller: ControllerConfig, steps: int, solver: str, in_axes=0, batch=0):
+    """A jitted batched rollout of ``batch`` teams returning final states and the
+    failed-step count (``in_axes``: which scenario leaves are batched, from
+    `share_common_leaves`)."""
+    if solver == "ours" and sharded(batch):
         # teams split over the devices (`prioqp_jax.distributed`), networks replicated
         cfg = SimConfig(controller=controller, dt=DT, num_steps=steps, record_every=steps)
         mesh = team_mesh()
@@ -164,7 +173,7 @@ def rollout_fn(controller: ControllerConfig, steps: int, solver: str, in_axes=0)
             x = jax.vmap(one, in_axes=(in_axes,))(s)
             return x, jnp.zeros((), jnp.int32)
 
-        if len(jax.devices()) > 1:
+        if sharded(batch):
             mesh = team_mesh()
             split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("teams"))
             return jax.jit(run, out_shardings=(split, None)), lambda s: shard_teams(s, mesh,
@@ -262,7 +271,8 @@ def time_call(fn_place, arg, reps: int):
         ca = compiled.cost_analysis()
         ca = ca[0] if isinstance(ca, list) else ca
         # (the cost of one device's program: a sharded rollout runs one per device)
-        flops = float(ca.get("flops", 0.0)) * len(jax.devices()) or None
+        flops = float(ca.get("flops", 0.0)) * (1 if place is None else len(jax.devices()))
+        flops = flops or None
     except Exception:  # cost analysis is best-effort, backend dependent
         pass
     return out, compile_s, best, flops
@@ -331,10 +341,10 @@ def main(argv=None) -> int:
         fn, place = fn_place
         return fn(arg if place is None else place(arg))
 
-    ref, bad = call(rollout_fn(ctrl, steps, "ours", axes), scen)
+    ref, bad = call(rollout_fn(ctrl, steps, "ours", axes, 4), scen)
     assert int(bad) == 0, "our pipeline reported failed steps"
     for peer in [p for p in ("ours+osqp", "ours+qpax") if p in solvers]:
-        x, pbad = call(rollout_fn(ctrl, steps, peer, axes), scen)
+        x, pbad = call(rollout_fn(ctrl, steps, peer, axes, 4), scen)
         diff = float(jnp.max(jnp.abs(x - ref)))
         results["agreement"][peer] = {"max_abs_state_diff": diff, "failed_steps": int(pbad),
                                       "agrees": diff < 1e-3}
@@ -350,7 +360,9 @@ def main(argv=None) -> int:
     print("matmul GFLOP/s:", results["matmul_gflops"])
 
     def record(solver, dtype, B, compile_s, run_s, flops, failed):
-        row = {"solver": solver, "dtype": dtype, "batch": B, "compile_s": compile_s,
+        row = {"solver": solver, "dtype": dtype, "batch": B,
+               "devices": len(jax.devices()) if solver in ("ours", "rows-only")
+               and sharded(B) else 1, "compile_s": compile_s,
                "run_s": run_s, "team_steps_per_s": B * steps / run_s, "failed": failed,
                "flops_per_team_step": None if flops is None else flops / (B * steps),
                "gflops": None if flops is None else flops / run_s / 1e9}
@@ -370,7 +382,7 @@ def main(argv=None) -> int:
                 if solver not in ("ours", "rows-only") and B not in peer_batches:
                     continue
                 try:
-                    (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, solver, axes),
+                    (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, solver, axes, B),
                                                    scen, reps)
                 except Exception as e:  # a peer that cannot run this case: say why, go on
                     msg = f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"
@@ -388,8 +400,10 @@ def main(argv=None) -> int:
     for N in ns:
         for M in ms:
             scen, axes, ctrl = scaling_batch(N, M, Bs, jnp.float32, key)
-            (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, "ours", axes), scen, reps)
-            row = {"N": N, "M": M, "batch": Bs, "compile_s": c, "team_steps_per_s":
+            (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, "ours", axes, Bs), scen,
+                                          reps)
+            row = {"N": N, "M": M, "batch": Bs, "devices": len(jax.devices()) if sharded(Bs)
+                   else 1, "compile_s": c, "team_steps_per_s":
                    Bs * steps / r, "failed": int(bad)}
             results["scaling"].append(row)
             print(f"scaling N={N:3d} M={M:2d}: {row['team_steps_per_s']:10.0f} team-steps/s "
