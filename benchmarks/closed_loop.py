@@ -42,13 +42,6 @@ from dataclasses import replace
 from pathlib import Path
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # (not on every platform)
-        return os.cpu_count() or 1
-
-
 def _host_devices(argv) -> int:
     """``--host-devices N`` from the command line, by default one per core (read before
     jax is imported: XLA takes the number of CPU devices from XLA_FLAGS at start-up)."""
@@ -60,7 +53,9 @@ def _host_devices(argv) -> int:
             except ValueError:
                 raise SystemExit(f"closed_loop.py: error: --host-devices must be an integer, "
                                  f"got {value!r}") from None
-    return _cores()
+    from prioqp_jax.distributed import available_cores  # (jax's CPU devices not made yet)
+
+    return available_cores()
 
 
 HOST_DEVICES = _host_devices(sys.argv[1:]) if __name__ == "__main__" else 1
@@ -124,17 +119,18 @@ def scaling_batch(N: int, M: int, B: int, dtype, key):
     return (*share_common_leaves(batch), ctrl)
 
 
-def sharded(batch: int) -> bool:
-    """Whether a batch is split over the devices: with several, and a multiple of their
-    count (a single team runs on one device)."""
-    return len(jax.devices()) > 1 and batch % len(jax.devices()) == 0
+def devices_for(batch: int) -> int:
+    """The devices a batch of ours or rows-only is split over: all of them, or one where
+    the batch is not a multiple of their count (a single team)."""
+    n = len(jax.devices())
+    return n if batch % n == 0 else 1
 
 
-def rollout_fn(controller: ControllerConfig, steps: int, solver: str, in_axes=0, batch=0):
+def rollout_fn(controller: ControllerConfig, steps: int, solver: str, in_axes, batch: int):
     """A jitted batched rollout of ``batch`` teams returning final states and the
     failed-step count (``in_axes``: which scenario leaves are batched, from
     `share_common_leaves`)."""
-    if solver == "ours" and sharded(batch):
+    if solver == "ours" and devices_for(batch) > 1:
         # teams split over the devices (`prioqp_jax.distributed`), networks replicated
         cfg = SimConfig(controller=controller, dt=DT, num_steps=steps, record_every=steps)
         mesh = team_mesh()
@@ -173,7 +169,7 @@ def rollout_fn(controller: ControllerConfig, steps: int, solver: str, in_axes=0,
             x = jax.vmap(one, in_axes=(in_axes,))(s)
             return x, jnp.zeros((), jnp.int32)
 
-        if sharded(batch):
+        if devices_for(batch) > 1:
             mesh = team_mesh()
             split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("teams"))
             return jax.jit(run, out_shardings=(split, None)), lambda s: shard_teams(s, mesh,
@@ -361,8 +357,8 @@ def main(argv=None) -> int:
 
     def record(solver, dtype, B, compile_s, run_s, flops, failed):
         row = {"solver": solver, "dtype": dtype, "batch": B,
-               "devices": len(jax.devices()) if solver in ("ours", "rows-only")
-               and sharded(B) else 1, "compile_s": compile_s,
+               "devices": devices_for(B) if solver in ("ours", "rows-only") else 1,
+               "compile_s": compile_s,
                "run_s": run_s, "team_steps_per_s": B * steps / run_s, "failed": failed,
                "flops_per_team_step": None if flops is None else flops / (B * steps),
                "gflops": None if flops is None else flops / run_s / 1e9}
@@ -402,8 +398,8 @@ def main(argv=None) -> int:
             scen, axes, ctrl = scaling_batch(N, M, Bs, jnp.float32, key)
             (x, bad), c, r, fl = time_call(rollout_fn(ctrl, steps, "ours", axes, Bs), scen,
                                           reps)
-            row = {"N": N, "M": M, "batch": Bs, "devices": len(jax.devices()) if sharded(Bs)
-                   else 1, "compile_s": c, "team_steps_per_s":
+            row = {"N": N, "M": M, "batch": Bs, "devices": devices_for(Bs),
+                   "compile_s": c, "team_steps_per_s":
                    Bs * steps / r, "failed": int(bad)}
             results["scaling"].append(row)
             print(f"scaling N={N:3d} M={M:2d}: {row['team_steps_per_s']:10.0f} team-steps/s "

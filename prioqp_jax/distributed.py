@@ -25,6 +25,7 @@ process, and process 0 writes the files.
 from __future__ import annotations
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -41,6 +42,15 @@ from prioqp_jax.simulate import (
 )
 
 AXIS = "teams"
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the platform has one):
+    the number of forced CPU devices that gives each core its own program."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # (not on every platform)
+        return os.cpu_count() or 1
 
 
 def initialize(coordinator: str, num_processes: int, process_id: int) -> None:

@@ -14,6 +14,7 @@ import os
 import sys
 
 from prioqp_jax.cli.parser import build_parser
+from prioqp_jax.distributed import available_cores
 
 
 def _default_value_functions() -> str:
@@ -74,13 +75,6 @@ def cpu_device_flags(argv, environ, cores: int) -> str | None:
     return f"{flags} --xla_force_host_platform_device_count={int(cores)}".strip()
 
 
-def _available_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # (not on every platform)
-        return os.cpu_count() or 1
-
-
 def console_main() -> None:
     """The `prioqp` console script: `main`, then exit with its status.
 
@@ -89,7 +83,7 @@ def console_main() -> None:
     interrupt can leave threads behind that crash that shutdown (a segmentation fault
     instead of exit status 130). The result files were already dealt with by then.
     """
-    flags = cpu_device_flags(sys.argv[1:], os.environ, _available_cores())
+    flags = cpu_device_flags(sys.argv[1:], os.environ, available_cores())
     if flags is not None:
         os.environ["XLA_FLAGS"] = flags
     try:
