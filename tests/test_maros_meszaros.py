@@ -65,3 +65,22 @@ def test_small_problems_are_solved_at_the_published_objective():
         assert abs(f - ref) <= OBJECTIVE_TOL * max(1.0, abs(ref)), (pb["name"], f, ref)
         assert violation(pb, z) <= OBJECTIVE_TOL, pb["name"]
         np.testing.assert_allclose(sol.z[k, n:], 0.0, atol=1e-12)
+
+
+def test_a_degenerate_variable_is_returned_on_its_bound_within_its_rows_rounding():
+    """QPCBLEND (83 variables, 74 rows): two variables end 1.7e-16 and 2.0e-16 beyond a bound
+    of 0 without a multiplier, 37 and 43 ulp of |z|_inf but 14 and 25 ulp of the terms of the
+    face rows they sit in; returned on the bound, the point is SOLVED at the published
+    objective (measured against the bound itself, 2e-16 beyond 0 is a violation of 100 %)."""
+    from maros_meszaros import OBJECTIVE_TOL, load, violation
+
+    pb = load(DATA / "QPCBLEND.npz")
+    ref = json.loads((DATA / "optcosts.json").read_text())["QPCBLEND"]
+    sol = solve_qp(*(jnp.asarray(pb[k]) for k in ("P", "q", "G", "h", "A", "b")),
+                   lb=jnp.asarray(pb["lb"]), ub=jnp.asarray(pb["ub"]))
+    z = np.asarray(sol.z)
+    assert int(sol.status) == QPStatus.SOLVED, QPStatus.message(int(sol.status))
+    f = 0.5 * z @ pb["P"] @ z + pb["q"] @ z + pb["r"]
+    assert abs(f - ref) <= OBJECTIVE_TOL * max(1.0, abs(ref)), (f, ref)
+    assert violation(pb, z) <= OBJECTIVE_TOL
+    assert np.all(z >= pb["lb"]) and np.all(z <= pb["ub"])  # on the bounds, not past them

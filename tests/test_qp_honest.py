@@ -511,6 +511,29 @@ def test_a_solved_speed_limit_holds_at_its_own_scale(dtype):
                                                                            over.shape))
 
 
+def test_the_rounding_allowance_of_a_variable_is_its_face_rows_largest_term():
+    """`face_row_scale` against a loop: for each variable, the largest ``max_k |M_ik z_k| /
+    |M_ij|`` over the active rows that contain it; rows that do not contain it or are not
+    active do not count, and a variable in no active row gets 0."""
+    from prioqp_jax.qp.stages import face_row_scale
+
+    rng = np.random.default_rng(3)
+    r, n = 7, 9
+    M = rng.normal(size=(r, n)) * 10.0 ** rng.uniform(-6, 6, size=(r, n))
+    M[rng.random((r, n)) < 0.4] = 0.0
+    M[:, -1] = 0.0  # the last variable sits in no row
+    z = rng.normal(size=n) * 10.0 ** rng.uniform(-3, 3, size=n)
+    active = rng.random(r) < 0.6
+    expected = np.zeros(n)
+    for j in range(n):
+        for i in range(r):
+            if active[i] and M[i, j] != 0:
+                expected[j] = max(expected[j], np.max(np.abs(M[i] * z)) / abs(M[i, j]))
+    got = np.asarray(face_row_scale(jnp.asarray(M), jnp.asarray(z), jnp.asarray(active)))
+    np.testing.assert_allclose(got, expected, rtol=1e-15)
+    assert got[-1] == 0.0 and np.all(got[:-1] >= 0.0)
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_an_arena_smaller_than_the_team_is_primal_infeasible(dtype):
     """Hard arena rows no admissible input can satisfy (robots 2 units outside a 0.2-wide

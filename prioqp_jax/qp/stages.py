@@ -78,9 +78,15 @@ CERTIFIED_FACE_PASSES = 4
 #: returned on the bound (rounding; see :func:`_result`). Maros-Meszaros QAFIRO ends with a
 #: variable at -2.6e-16 below a bound of 0 without a multiplier (0.12 ulp of |z|_inf = 10).
 #: Not more: at 64, float32 controller QPs whose slacks are ~1e4 had inputs moved onto a
-#: speed limit of 0.17 and certified at wrong points (Maros-Meszaros QPCBLEND, 37 ulp off a
-#: bound of 0, stays INACCURATE).
+#: speed limit of 0.17 and certified at wrong points.
 SNAP_ULPS = 4.0
+#: ... or by at most this many ulp of the largest term ``|G_ik z_k| / |G_ij|`` of the active
+#: and equality rows it sits in (:func:`face_row_scale`: what rounding those rows' terms
+#: moves it by). Maros-Meszaros QPCBLEND ends with two variables beyond a bound of 0
+#: without a multiplier by 37 and 43 ulp of |z|_inf, but 14 and 25 ulp of this; the float32
+#: controller QP that 64 ulp of |z|_inf certified at a wrong point has its input 3.3e4 ulp
+#: of this beyond its speed limit.
+ROW_SNAP_ULPS = 32.0
 
 
 class Stage(enum.IntEnum):
@@ -252,12 +258,17 @@ def _result(data: LaneData, insp: Inspection, sq: ScaledQP, zt, w, mu_hi, mu_lo,
     # A variable that rounding (unscaling, the proximal centres) put beyond a bound sits
     # on it: the bound's own scale would count 1e-13 beyond a bound of 0 as a violation of
     # 100 %. That is a bound of its face (a positive multiplier), or one it passes by at
-    # most SNAP_ULPS ulp of the bound's or the point's size (a degenerate variable at a
-    # bound of 0 without a multiplier). The point is then checked as it is returned.
+    # most SNAP_ULPS ulp of the bound's or the point's size, or by at most ROW_SNAP_ULPS
+    # ulp of what its face rows leave it (a degenerate variable at a bound of 0 without a
+    # multiplier). The point is then checked as it is returned.
     zinf = jnp.max(jnp.abs(r.z), initial=0.0)
+    eps = jnp.finfo(r.z.dtype).eps
+    settled = jnp.maximum(face_row_scale(data.G, r.z, y_ineq > 0),
+                          face_row_scale(data.A, r.z, jnp.ones((p,), bool)))
 
     def near(gap, bound):
-        return gap <= SNAP_ULPS * jnp.finfo(r.z.dtype).eps * jnp.maximum(jnp.abs(bound), zinf)
+        return (gap <= SNAP_ULPS * eps * jnp.maximum(jnp.abs(bound), zinf)) \
+            | (gap <= ROW_SNAP_ULPS * eps * settled)
 
     low = (r.z < data.lb) & ((ylb > 0) | near(data.lb - r.z, data.lb)) & ~ray
     high = (r.z > data.ub) & ((yub > 0) | near(r.z - data.ub, data.ub)) & ~ray
@@ -274,6 +285,20 @@ def _result(data: LaneData, insp: Inspection, sq: ScaledQP, zt, w, mu_hi, mu_lo,
     return r._replace(residual=residual, infeasible=ray & farkas & insp.good,
                       converged=r.converged | accepted,
                       stage=jnp.where(accepted, Stage.DONE, r.stage).astype(jnp.int32))
+
+
+def face_row_scale(M, z, active):
+    """``(n,)``: for each variable ``j``, the largest ``max_k |M_ik z_k| / |M_ij|`` over the
+    rows ``i`` of ``active`` that contain it (0 where none does).
+
+    A face row ``M_i z = h_i`` fixes ``z_j = (h_i - sum_{k != j} M_ik z_k) / M_ij``, so
+    rounding its terms moves ``z_j`` by a few ulp of this (``M (r, n)``, ``z (n,)``,
+    ``active (r,)`` bool)."""
+    absM = jnp.abs(M)
+    largest = jnp.max(absM * jnp.abs(z)[None, :], axis=1, initial=0.0)
+    held = active[:, None] & (absM > 0)
+    ratio = jnp.where(held, largest[:, None] / jnp.where(held, absM, 1.0), 0.0)
+    return jnp.max(ratio, axis=0, initial=0.0)
 
 
 def _certified(pt, cfg: Settings):
