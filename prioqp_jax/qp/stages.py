@@ -85,8 +85,10 @@ SNAP_ULPS = 4.0
 #: moves it by). Maros-Meszaros QPCBLEND ends with two variables beyond a bound of 0
 #: without a multiplier by 37 and 43 ulp of |z|_inf, but 14 and 25 ulp of this; the float32
 #: controller QP that 64 ulp of |z|_inf certified at a wrong point has its input 3.3e4 ulp
-#: of this beyond its speed limit.
+#: of this beyond its speed limit. The rows' allowance never exceeds ROW_SNAP_CAP_ULPS ulp
+#: of ``max(|bound|, |z|_inf)`` (a tiny coefficient would make it unbounded).
 ROW_SNAP_ULPS = 32.0
+ROW_SNAP_CAP_ULPS = 64.0
 
 
 class Stage(enum.IntEnum):
@@ -259,16 +261,18 @@ def _result(data: LaneData, insp: Inspection, sq: ScaledQP, zt, w, mu_hi, mu_lo,
     # on it: the bound's own scale would count 1e-13 beyond a bound of 0 as a violation of
     # 100 %. That is a bound of its face (a positive multiplier), or one it passes by at
     # most SNAP_ULPS ulp of the bound's or the point's size, or by at most ROW_SNAP_ULPS
-    # ulp of what its face rows leave it (a degenerate variable at a bound of 0 without a
-    # multiplier). The point is then checked as it is returned.
+    # ulp of the largest term of its face rows and ROW_SNAP_CAP_ULPS of that size (a
+    # degenerate variable at a bound of 0 without a multiplier). The point is then checked
+    # as it is returned.
     zinf = jnp.max(jnp.abs(r.z), initial=0.0)
     eps = jnp.finfo(r.z.dtype).eps
     settled = jnp.maximum(face_row_scale(data.G, r.z, y_ineq > 0),
                           face_row_scale(data.A, r.z, jnp.ones((p,), bool)))
 
     def near(gap, bound):
-        return (gap <= SNAP_ULPS * eps * jnp.maximum(jnp.abs(bound), zinf)) \
-            | (gap <= ROW_SNAP_ULPS * eps * settled)
+        size = jnp.maximum(jnp.abs(bound), zinf)
+        return (gap <= SNAP_ULPS * eps * size) | (
+            (gap <= ROW_SNAP_ULPS * eps * settled) & (gap <= ROW_SNAP_CAP_ULPS * eps * size))
 
     low = (r.z < data.lb) & ((ylb > 0) | near(data.lb - r.z, data.lb)) & ~ray
     high = (r.z > data.ub) & ((yub > 0) | near(r.z - data.ub, data.ub)) & ~ray
