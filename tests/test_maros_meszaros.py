@@ -45,8 +45,18 @@ def _padded(pb):
     return P, q, G, h, A, b, lb, ub
 
 
+def _assert_at_published_objective(pb, z, ref):
+    """The objective at z within OBJECTIVE_TOL of the published ``ref`` (relative to
+    max(1, |ref|)), rows and bounds within OBJECTIVE_TOL (the benchmark's grade)."""
+    from maros_meszaros import OBJECTIVE_TOL, violation
+
+    f = 0.5 * z @ pb["P"] @ z + pb["q"] @ z + pb["r"]
+    assert abs(f - ref) <= OBJECTIVE_TOL * max(1.0, abs(ref)), (pb["name"], f, ref)
+    assert violation(pb, z) <= OBJECTIVE_TOL, pb["name"]
+
+
 def test_small_problems_are_solved_at_the_published_objective():
-    from maros_meszaros import OBJECTIVE_TOL, load, violation
+    from maros_meszaros import load
 
     optcosts = json.loads((DATA / "optcosts.json").read_text())
     problems = [load(f) for f in sorted(DATA.glob("*.npz"))]
@@ -58,12 +68,8 @@ def test_small_problems_are_solved_at_the_published_objective():
         P, q, G, h, A, b, lb=lb, ub=ub)))(*data)
     for k, pb in enumerate(small):
         n = pb["q"].shape[0]
-        z = np.asarray(sol.z[k, :n])
-        f = 0.5 * z @ pb["P"] @ z + pb["q"] @ z + pb["r"]
-        ref = optcosts[pb["name"]]
         assert int(sol.status[k]) == QPStatus.SOLVED, (pb["name"], int(sol.status[k]))
-        assert abs(f - ref) <= OBJECTIVE_TOL * max(1.0, abs(ref)), (pb["name"], f, ref)
-        assert violation(pb, z) <= OBJECTIVE_TOL, pb["name"]
+        _assert_at_published_objective(pb, np.asarray(sol.z[k, :n]), optcosts[pb["name"]])
         np.testing.assert_allclose(sol.z[k, n:], 0.0, atol=1e-12)
 
 
@@ -72,7 +78,7 @@ def test_a_degenerate_variable_is_returned_on_its_bound_within_its_rows_rounding
     of 0 without a multiplier, 37 and 43 ulp of |z|_inf but 14 and 25 ulp of the terms of the
     face rows they sit in; returned on the bound, the point is SOLVED at the published
     objective (measured against the bound itself, 2e-16 beyond 0 is a violation of 100 %)."""
-    from maros_meszaros import OBJECTIVE_TOL, load, violation
+    from maros_meszaros import load
 
     pb = load(DATA / "QPCBLEND.npz")
     ref = json.loads((DATA / "optcosts.json").read_text())["QPCBLEND"]
@@ -80,7 +86,5 @@ def test_a_degenerate_variable_is_returned_on_its_bound_within_its_rows_rounding
                    lb=jnp.asarray(pb["lb"]), ub=jnp.asarray(pb["ub"]))
     z = np.asarray(sol.z)
     assert int(sol.status) == QPStatus.SOLVED, QPStatus.message(int(sol.status))
-    f = 0.5 * z @ pb["P"] @ z + pb["q"] @ z + pb["r"]
-    assert abs(f - ref) <= OBJECTIVE_TOL * max(1.0, abs(ref)), (f, ref)
-    assert violation(pb, z) <= OBJECTIVE_TOL
+    _assert_at_published_objective(pb, z, ref)
     assert np.all(z >= pb["lb"]) and np.all(z <= pb["ub"])  # on the bounds, not past them

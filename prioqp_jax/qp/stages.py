@@ -264,19 +264,21 @@ def _result(data: LaneData, insp: Inspection, sq: ScaledQP, zt, w, mu_hi, mu_lo,
     # ulp of the largest term of its face rows and ROW_SNAP_CAP_ULPS of that size (a
     # degenerate variable at a bound of 0 without a multiplier). The point is then checked
     # as it is returned.
-    zinf = jnp.max(jnp.abs(r.z), initial=0.0)
-    eps = jnp.finfo(r.z.dtype).eps
-    settled = jnp.maximum(face_row_scale(data.G, r.z, y_ineq > 0),
-                          face_row_scale(data.A, r.z, jnp.ones((p,), bool)))
+    # (a problem without bounds has none to snap to: skipped at trace time)
+    if cfg.box or cfg.bound_rows:
+        zinf = jnp.max(jnp.abs(r.z), initial=0.0)
+        eps = jnp.finfo(r.z.dtype).eps
+        settled = jnp.maximum(face_row_scale(data.G, r.z, y_ineq > 0),
+                              face_row_scale(data.A, r.z, jnp.ones((p,), bool)))
 
-    def near(gap, bound):
-        size = jnp.maximum(jnp.abs(bound), zinf)
-        return (gap <= SNAP_ULPS * eps * size) | (
-            (gap <= ROW_SNAP_ULPS * eps * settled) & (gap <= ROW_SNAP_CAP_ULPS * eps * size))
+        def near(gap, bound):
+            size = jnp.maximum(jnp.abs(bound), zinf)
+            return (gap <= SNAP_ULPS * eps * size) | (
+                (gap <= ROW_SNAP_ULPS * eps * settled) & (gap <= ROW_SNAP_CAP_ULPS * eps * size))
 
-    low = (r.z < data.lb) & ((ylb > 0) | near(data.lb - r.z, data.lb)) & ~ray
-    high = (r.z > data.ub) & ((yub > 0) | near(r.z - data.ub, data.ub)) & ~ray
-    r = r._replace(z=jnp.where(low, data.lb, jnp.where(high, data.ub, r.z)))
+        low = (r.z < data.lb) & ((ylb > 0) | near(data.lb - r.z, data.lb)) & ~ray
+        high = (r.z > data.ub) & ((yub > 0) | near(r.z - data.ub, data.ub)) & ~ray
+        r = r._replace(z=jnp.where(low, data.lb, jnp.where(high, data.ub, r.z)))
     residual = kkt_residual(data.P, data.q, data.G, data.h, data.A, data.b, data.lb, data.ub,
                             r.z, y_ineq, y_eq, ylb, yub, bounds=cfg.box or cfg.bound_rows)
     farkas = run_if(ray, lambda: farkas_certificate(data.G, data.h, data.A, data.b, data.lb,
