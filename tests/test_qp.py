@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from prioqp_jax import QPSolution, QPStatus, solve_qp, solve_qp_batch
-from prioqp_jax.qp import cold_start
+from prioqp_jax.qp import cold_start, solve_settings
 from prioqp_jax.qp.problems import (
     QPBatch,
     compare_to_reference,
@@ -16,6 +16,7 @@ from prioqp_jax.qp.problems import (
     dense_family,
     reference_solve,
 )
+from prioqp_jax.qp.stages import LaneData, Stage, empty_result, face_slots, warm_stage
 
 #: ``jit(vmap(solve_qp))`` on ``(P, q, G, h, A, b)``: one jitted function, so that tests of
 #: one shape share its compiled program.
@@ -202,6 +203,55 @@ def test_warm_start_is_exact_and_cheaper():
     # warm start from the exact solution of the same problem: zero or one iteration
     same = warmf(*data, cold)
     assert np.asarray(same.iterations).max() <= 1
+
+
+@pytest.mark.parametrize("bounds", [False, True])
+def test_a_chunks_warm_faces_are_solved_at_its_largest_face_size(bounds):
+    """The warm stage gathers a chunk's faces into the smallest of ``face_slots(k)`` that
+    holds its largest face. With 38 rows (sizes 16, 32, 38), a chunk of faces of at most 16
+    rows is solved at 16; the same lanes beside one face of every row are solved at 38:
+    both give each lane the same outcome, and a certified point is the cold solve's."""
+    rng = np.random.default_rng(3)
+    batch = controller_family(rng, 48, 3, 8)
+    P, q, G, h = (jnp.asarray(a) for a in (batch.P, batch.q, batch.G, batch.h))
+    B, k, n = G.shape
+    # (inputs within +-1: ~3 of the 6 at a bound; some problems are infeasible then)
+    lb = jnp.where(jnp.arange(n) < 6, -1.0, -jnp.inf) * jnp.ones((B, 1))
+    lb = lb if bounds else jnp.full((B, n), -jnp.inf)
+    ub = -lb
+    cold = solve_qp_batch(P, q, G, h, lb=lb, ub=ub)
+    solved = np.asarray(cold.status) == QPStatus.SOLVED
+    assert solved.sum() >= 0.75 * B
+    face = np.sum(np.asarray(cold.y_ineq) > 0, axis=1)
+    small = np.nonzero((face <= 16) & solved)[0][:12]
+    assert face_slots(k) == (16, 32, 38) and len(small) == 12 and face[small].max() > 8
+    if bounds:
+        assert np.sum(np.asarray(cold.y_lb + cold.y_ub)[small] > 0) >= 12
+    lanes = np.concatenate([small, [np.argmax(np.where(solved, face, 0))]])
+
+    def chunk_of(idx, y):
+        data = LaneData(P[idx], q[idx], G[idx], h[idx], jnp.zeros((len(idx), 0, n)),
+                        jnp.zeros((len(idx), 0)), lb[idx], ub[idx])
+        blank = jax.vmap(lambda s: empty_result(n, k, P.dtype, s))(
+            jnp.full((len(idx),), Stage.FAST, jnp.int32))
+        prev = blank._replace(z=cold.z[idx], y=y, y_lb=cold.y_lb[idx], y_ub=cold.y_ub[idx])
+        return data, jnp.zeros((len(idx), n)), prev
+
+    cfg = solve_settings(P.dtype, k, 0, n, bounds, False).stages
+    at16 = warm_stage(*chunk_of(small, cold.y_ineq[small]), cfg=cfg)
+    # the last lane's warm start has every row on its face: the chunk is solved at 38
+    y_all = jnp.concatenate([cold.y_ineq[small], jnp.ones((1, k))])
+    at38 = warm_stage(*chunk_of(lanes, y_all), cfg=cfg)
+    done = np.asarray(at16.stage) == Stage.DONE
+    # (a face of dependent rows goes on to the fast path: here 1 of the 12 without bounds,
+    # 5 with them, at either size)
+    assert done.sum() >= (6 if bounds else 10)
+    np.testing.assert_array_equal(at16.stage, at38.stage[:-1])
+    np.testing.assert_allclose(at16.z[done], cold.z[small][done], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(at16.z, at38.z[:-1], rtol=1e-10, atol=1e-10)
+    # (the family repeats priority rows, so only the multipliers' sum G'y is unique)
+    force16, force38 = (jnp.einsum("bkn,bk->bn", G[small], y) for y in (at16.y, at38.y[:-1]))
+    np.testing.assert_allclose(force16, force38, rtol=1e-10, atol=1e-9)
 
 
 def test_older_warm_starts_are_tried_in_turn():

@@ -22,6 +22,7 @@ import argparse
 import dataclasses
 import os
 import time
+from functools import partial
 
 import jax
 
@@ -132,7 +133,9 @@ def main():
     def run(fn, lanes, prev, width):
         """``fn`` from ``prev`` on ``lanes`` (indices), in chunks of ``width`` as the driver
         runs it (``lax.map`` over the chunks, one call): the results and the seconds."""
-        one = jax.vmap(lambda d, c, p: fn(d, c, p, cfg=cfg))
+        # (the warm stage takes a chunk itself: it sizes the chunk's face systems)
+        one = (partial(fn, cfg=cfg) if fn is warm_stage
+               else jax.vmap(lambda d, c, p: fn(d, c, p, cfg=cfg)))
         f = jax.jit(lambda *a: chunked(one, a, width))
         sub = jax.tree_util.tree_map(lambda a: a[lanes], (data, center, prev))
         return f(*sub), best_time(f, *sub, rounds=args.rounds)

@@ -120,17 +120,19 @@ def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
                                   y_ub=zero if bound_rows else c.y_ub)
 
         def attempt(data, center, candidate, kept):
-            """A candidate's face; a lane it does not finish keeps ``kept``."""
+            """A candidate's face on a chunk; a lane it does not finish keeps ``kept``."""
             out = warm_stage(data, center, candidate, cfg=cfg)
             done = out.stage == Stage.DONE
-            return jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), out, kept)
+            return jax.tree_util.tree_map(
+                lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b),
+                out, kept)
 
         def try_candidate(i, lanes):
             # 2. the previous faces: the newest batch-wide, each older one on the problems
             # whose newer faces failed (those keep the newest as the fast path's warm start)
             todo = (i == 0) | (lanes.stage != Stage.DONE)
             candidate = jax.tree_util.tree_map(lambda a: a[i], candidates)
-            return for_lanes(jax.vmap(lambda a: attempt(*a)), (data, center, candidate, lanes),
+            return for_lanes(lambda a: attempt(*a), (data, center, candidate, lanes),
                              lanes, todo, chunk)
 
         # (one loop over the candidates, newest first: the warm stage is compiled once)

@@ -1,4 +1,5 @@
-"""The stages of one solve, each a function of one problem (batched with ``vmap``).
+"""The stages of one solve, each a function of one problem (batched with ``vmap``), except
+the warm stage, which takes a chunk of problems.
 
 Every stage takes the problem's data and what the previous stage left (a
 :class:`LaneResult` in the caller's units), scales the problem itself
@@ -8,7 +9,8 @@ the problem still needs:
 1. :func:`warm_stage` (warm starts only): the previous solution's face -- its active rows
    and the variables at a bound -- solved as it is, by one factorization of the reduced
    system and a certificate. No loop: in a closed loop the face rarely changes, and every
-   problem of a batch costs the same.
+   problem of a chunk costs the same, the chunk's face systems gathered into the smallest
+   size that holds its largest face (:func:`face_slots`).
 2. :func:`fast_stage`: principal pivoting with bounds as bounds
    (:mod:`prioqp_jax.qp.pivot`), from the warm face or from scratch, then one refinement
    step with the tableau's face inverse. In float32 a face whose Gram matrix is
@@ -21,8 +23,8 @@ the problem still needs:
    Farkas ray (:mod:`prioqp_jax.qp.safeguard`); every problem ends here at the latest.
 
 :mod:`prioqp_jax.qp.driver` runs them over a batch, each stage on the problems that need it.
-Each stage, and the scaling and certificate that every stage shares, is jitted on one
-problem's shapes with its :class:`Settings` static: a process traces it once per problem
+Each stage (the warm stage: each of its three parts), and the scaling and certificate that
+every stage shares, is jitted on one problem's shapes with its :class:`Settings` static: a process traces it once per problem
 shape and settings, whatever the chunk size, for both traces of a vmapped ``solve_qp``
 (the unbatched one and its batch rule's) and for every later program of that shape; only
 its batching is repeated. XLA inlines the calls, so the compiled program is unchanged.
@@ -40,6 +42,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from prioqp_jax.qp.batching import run_if
 from prioqp_jax.qp.certificate import farkas_certificate, kkt_residual
@@ -312,28 +315,82 @@ def _certified(pt, cfg: Settings):
         & jnp.all(jnp.isfinite(pt.w))
 
 
+def face_slots(k: int) -> tuple[int, ...]:
+    """The sizes a warm face system of ``k`` rows is solved at: the powers of two from 16
+    below ``k``, then ``k`` itself (``k`` alone up to 16 rows). A chunk's faces are
+    gathered into the smallest size that holds its largest face (:func:`warm_stage`);
+    each size is one more branch to compile."""
+    sizes, s = [], 16
+    while s < k:
+        sizes.append(s)
+        s *= 2
+    return (*sizes, k)
+
+
 @partial(jax.jit, static_argnames=("cfg",))
-def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
-    """Solve the face of ``prev`` (its positive multipliers and equality rows, its
-    variables with a positive bound multiplier) by one Cholesky factorization of the
-    reduced face system plus one refinement step; ``DONE`` when certified, else ``FAST``
-    (with ``prev``'s multipliers kept as the fast path's warm start)."""
+def _warm_start(data: LaneData, center, prev: LaneResult, cfg: Settings):
+    """One lane's scaled problem and the scaled multipliers of its warm start."""
     insp, sq = _prepare(data, center, cfg)
-    w0, mh0, ml0 = _to_scaled(sq, prev)
+    return insp, sq, _to_scaled(sq, prev)
+
+
+@partial(jax.jit, static_argnames=("cfg", "slots"))
+def _warm_face(sq: ScaledQP, w0, mh0, ml0, cfg: Settings, slots: int):
+    """The point of one lane's warm face (rows ``w0 > 0`` and the equality rows, variables
+    with a positive bound multiplier at their bound): the reduced face system factored
+    once, its multipliers, then one refinement step from the point's own slacks.
+
+    ``slots``: the face's rows are gathered, in index order, into a ``(slots, slots)``
+    system (at least the face's size; the empty slots hold the identity); ``slots = k`` is
+    the ``(k, k)`` system with the identity off the face. The system costs
+    ``slots^2 n + slots^3 / 3``: a face of 32 of 80 rows in 32 slots takes a sixth of the
+    full system's products and a fifteenth of its factorization.
+    """
+    k = sq.C.shape[0]
     a = sq.is_eq | (w0 > 0)
     if cfg.box:
         fix_hi, fix_lo = mh0 > 0, ml0 > 0
-        M, cF = reduced_dual(sq.c, sq.C, sq.qt, sq.lo, sq.hi, fix_hi, fix_lo, cfg.eps)
     else:
         fix_hi = fix_lo = jnp.zeros_like(sq.qt, bool)
-        M, cF = sq.H, sq.c
-    L = cholesky(masked_face_matrix(M, a, cfg.eps))
-    w = jnp.where(a, cho_solve(L, jnp.where(a, -cF, 0.0)), 0.0)
+    if slots == k:
+        on = a
+
+        def gather(v):
+            return v
+
+        def scatter(x):
+            return x
+    else:
+        order = jnp.nonzero(a, size=slots, fill_value=k)[0]  # the face rows, in index order
+        on = order < k
+        take = jnp.minimum(order, k - 1)
+
+        def gather(v):  # (k, ...) -> the face's (slots, ...)
+            return v[take]
+
+        def scatter(x):  # the face's (slots,) -> (k,), 0 off the face (slot k: dropped)
+            return jnp.zeros((k,), x.dtype).at[order].set(x, mode="drop")
+    if cfg.box:
+        M, cF = reduced_dual(gather(sq.c), gather(sq.C), sq.qt, sq.lo, sq.hi, fix_hi, fix_lo,
+                             cfg.eps)
+    else:
+        M, cF = (sq.H if slots == k else sq.H[take][:, take]), gather(sq.c)
+    L = cholesky(masked_face_matrix(M, on, cfg.eps))
+
+    def solve(r):  # (H_aa + eps I)^{-1} r_a on the face's slots, 0 on the others
+        return jnp.where(on, cho_solve(L, jnp.where(on, r, 0.0)), 0.0)
+
+    w = scatter(solve(-cF))
     pt = box_point(sq.C, sq.d, sq.qt, sq.lo, sq.hi, sq.is_eq, w, fix_hi, fix_lo)
-    s = sq.d - sq.C @ pt.zt
-    w2 = w - jnp.where(a, cho_solve(L, jnp.where(a, s, 0.0)), 0.0)
+    w2 = w - scatter(solve(gather(sq.d - sq.C @ pt.zt)))
     pt2 = box_point(sq.C, sq.d, sq.qt, sq.lo, sq.hi, sq.is_eq, w2, fix_hi, fix_lo)
-    pt = jax.tree_util.tree_map(lambda x, y: jnp.where(pt2.err < pt.err, x, y), pt2, pt)
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(pt2.err < pt.err, x, y), pt2, pt)
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def _warm_result(data: LaneData, insp: Inspection, sq: ScaledQP, pt, prev: LaneResult,
+                 cfg: Settings) -> LaneResult:
+    """One lane's warm-face outcome: ``DONE`` when certified, else ``prev`` (``FAST``)."""
     ok = _certified(pt, cfg)
     out = _result(data, insp, sq, pt.zt, pt.w, pt.mu_hi, pt.mu_lo, pt.err, prev.iterations,
                   ok, jnp.zeros((), bool), jnp.where(ok, Stage.DONE, Stage.FAST), cfg)
@@ -341,6 +398,34 @@ def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneR
     return jax.tree_util.tree_map(lambda new, old: jnp.where(ok | (out.stage == Stage.DONE),
                                                              new, old), out,
                                   prev._replace(stage=out.stage))
+
+
+def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
+    """Solve the face of ``prev`` on a *chunk* of lanes (every argument with a leading lane
+    axis; unlike the other stages, which take one lane): its positive multipliers and
+    equality rows, its variables with a positive bound multiplier, by one Cholesky
+    factorization of the reduced face system plus one refinement step; ``DONE`` when
+    certified, else ``FAST`` (with ``prev``'s multipliers kept as the fast path's warm
+    start).
+
+    The chunk's face systems are solved at the smallest of :func:`face_slots` that holds
+    its largest face (``lax.switch`` on the chunk, so one size's work runs): in a closed
+    loop with many priority rows the face is a small part of the rows.
+    """
+    insp, sq, (w0, mh0, ml0) = jax.vmap(partial(_warm_start, cfg=cfg))(data, center, prev)
+    sizes = face_slots(sq.C.shape[1])
+
+    def at(slots):
+        return lambda ops: jax.vmap(partial(_warm_face, cfg=cfg, slots=slots))(*ops)
+
+    ops = (sq, w0, mh0, ml0)
+    if len(sizes) == 1:
+        pt = at(sizes[0])(ops)
+    else:
+        largest = jnp.max(jnp.sum(sq.is_eq | (w0 > 0), axis=1))
+        pt = lax.switch(jnp.searchsorted(jnp.asarray(sizes), largest),
+                        [at(s) for s in sizes], ops)
+    return jax.vmap(partial(_warm_result, cfg=cfg))(data, insp, sq, pt, prev)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
