@@ -119,21 +119,14 @@ def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
             return lanes._replace(z=c.z, y=y, y_lb=zero if bound_rows else c.y_lb,
                                   y_ub=zero if bound_rows else c.y_ub)
 
-        def attempt(data, center, candidate, kept):
-            """A candidate's face on a chunk; a lane it does not finish keeps ``kept``."""
-            out = warm_stage(data, center, candidate, cfg=cfg)
-            done = out.stage == Stage.DONE
-            return jax.tree_util.tree_map(
-                lambda a, b: jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b),
-                out, kept)
-
         def try_candidate(i, lanes):
             # 2. the previous faces: the newest batch-wide, each older one on the problems
             # whose newer faces failed (those keep the newest as the fast path's warm start)
             todo = (i == 0) | (lanes.stage != Stage.DONE)
             candidate = jax.tree_util.tree_map(lambda a: a[i], candidates)
-            return for_lanes(lambda a: attempt(*a), (data, center, candidate, lanes),
-                             lanes, todo, chunk)
+            # (a lane a candidate does not finish keeps what it had)
+            return for_lanes(lambda a: warm_stage(*a[:3], cfg=cfg, kept=a[3]),
+                             (data, center, candidate, lanes), lanes, todo, chunk)
 
         # (one loop over the candidates, newest first: the warm stage is compiled once)
         candidates = jax.tree_util.tree_map(lambda *c: jnp.stack(c), *map(start, init))

@@ -24,10 +24,11 @@ the problem still needs:
 
 :mod:`prioqp_jax.qp.driver` runs them over a batch, each stage on the problems that need it.
 Each stage (the warm stage: each of its three parts), and the scaling and certificate that
-every stage shares, is jitted on one problem's shapes with its :class:`Settings` static: a process traces it once per problem
-shape and settings, whatever the chunk size, for both traces of a vmapped ``solve_qp``
-(the unbatched one and its batch rule's) and for every later program of that shape; only
-its batching is repeated. XLA inlines the calls, so the compiled program is unchanged.
+every stage shares, is jitted on one problem's shapes with its :class:`Settings` static: a
+process traces it once per problem shape and settings, whatever the chunk size, for both
+traces of a vmapped ``solve_qp`` (the unbatched one and its batch rule's) and for every
+later program of that shape; only its batching is repeated. XLA inlines the calls, so the
+compiled program is unchanged.
 A stage *certifies* a point when its scaled KKT error is within ``FAST_MARGIN * tol``, or
 (``Settings.accept``, float64) when its ``kkt_residual`` in the caller's units is already
 within a small fraction of the caller's tol; the final status is decided on the unscaled
@@ -389,24 +390,24 @@ def _warm_face(sq: ScaledQP, w0, mh0, ml0, cfg: Settings, slots: int):
 
 @partial(jax.jit, static_argnames=("cfg",))
 def _warm_result(data: LaneData, insp: Inspection, sq: ScaledQP, pt, prev: LaneResult,
-                 cfg: Settings) -> LaneResult:
-    """One lane's warm-face outcome: ``DONE`` when certified, else ``prev`` (``FAST``)."""
+                 kept: LaneResult, cfg: Settings) -> LaneResult:
+    """One lane's warm-face outcome: ``DONE`` when certified, else ``kept`` (``FAST``)."""
     ok = _certified(pt, cfg)
     out = _result(data, insp, sq, pt.zt, pt.w, pt.mu_hi, pt.mu_lo, pt.err, prev.iterations,
                   ok, jnp.zeros((), bool), jnp.where(ok, Stage.DONE, Stage.FAST), cfg)
-    # an uncertified lane keeps the warm start it came with
-    return jax.tree_util.tree_map(lambda new, old: jnp.where(ok | (out.stage == Stage.DONE),
-                                                             new, old), out,
-                                  prev._replace(stage=out.stage))
+    # (a certified point is DONE; _result may also finish an uncertified one)
+    return jax.tree_util.tree_map(lambda new, old: jnp.where(out.stage == Stage.DONE, new, old),
+                                  out, kept._replace(stage=out.stage))
 
 
-def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
+def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings,
+               kept: LaneResult | None = None) -> LaneResult:
     """Solve the face of ``prev`` on a *chunk* of lanes (every argument with a leading lane
     axis; unlike the other stages, which take one lane): its positive multipliers and
     equality rows, its variables with a positive bound multiplier, by one Cholesky
     factorization of the reduced face system plus one refinement step; ``DONE`` when
-    certified, else ``FAST`` (with ``prev``'s multipliers kept as the fast path's warm
-    start).
+    certified, else ``kept`` (default ``prev``, whose multipliers are then the fast path's
+    warm start) at stage ``FAST``.
 
     The chunk's face systems are solved at the smallest of :func:`face_slots` that holds
     its largest face (``lax.switch`` on the chunk, so one size's work runs): in a closed
@@ -425,7 +426,8 @@ def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneR
         largest = jnp.max(jnp.sum(sq.is_eq | (w0 > 0), axis=1))
         pt = lax.switch(jnp.searchsorted(jnp.asarray(sizes), largest),
                         [at(s) for s in sizes], ops)
-    return jax.vmap(partial(_warm_result, cfg=cfg))(data, insp, sq, pt, prev)
+    return jax.vmap(partial(_warm_result, cfg=cfg))(data, insp, sq, pt, prev,
+                                                    prev if kept is None else kept)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
