@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from prioqp_jax import QPSolution, QPStatus, solve_qp, solve_qp_batch
-from prioqp_jax.qp import cold_start, solve_settings
+from prioqp_jax.qp import cold_start, default_tol, solve_settings
 from prioqp_jax.qp.problems import (
     QPBatch,
     compare_to_reference,
@@ -355,3 +355,27 @@ def test_montecarlo_dependent_faces_vs_daqp():
         assert np.all(np.asarray(sol.kkt_residual) <= 1e-9), np.asarray(sol.kkt_residual)
         r = compare_to_reference(batch, sol.z, sol.status, tol=1e-9)
         assert r["agree"] == B, r
+
+
+def test_float32_faces_many_exchanges_from_the_fast_paths_face_are_solved():
+    """10 float32 QPs of a closed loop with 16 go-to-goal tasks in two levels (l = 0.05) on 6
+    robots (80 rows over 28 variables; at the start and after 10 steps of 10 ms, 64 teams at
+    random starts) that came back INACCURATE with a KKT residual of 3e-4..2.5e-2: up to 41
+    rows are active, dependent, with multipliers up to 3e3, and the fast path's regularized
+    face is 15-19 exchanges from an optimal one. The QR face stage reaches it in float32
+    (`face_passes`); DAQP (float64, on the same data) is the reference."""
+    d = np.load(Path(__file__).parent / "data" / "scaling_dependent_faces_float32.npz")
+    B, m = d["h"].shape
+    n = d["q"].shape[1]
+    args = [jnp.asarray(d[k], jnp.float32) for k in ("P", "q", "G", "h", "lb", "ub")]
+    sol = jax.jit(jax.vmap(lambda P, q, G, h, lb, ub: solve_qp(P, q, G, h, lb=lb, ub=ub)))(*args)
+    assert np.all(np.asarray(sol.status) == QPStatus.SOLVED), np.asarray(sol.status)
+    assert np.all(np.asarray(sol.kkt_residual) <= default_tol(jnp.float32))
+    finite = np.isfinite(d["ub"][0])  # (the inputs' speed limits; the slacks are free)
+    bound_rows = np.vstack([np.eye(n)[finite], -np.eye(n)[finite]])
+    G = np.concatenate([d["G"], np.broadcast_to(bound_rows, (B,) + bound_rows.shape)], 1)
+    h = np.concatenate([d["h"], d["ub"][:, finite], -d["lb"][:, finite]], 1)
+    batch = QPBatch(*(np.asarray(a, np.float64) for a in (d["P"], d["q"], G, h)),
+                    np.zeros((B, 0, n)), np.zeros((B, 0)))
+    r = compare_to_reference(batch, sol.z, sol.status, tol=1e-3)
+    assert r["agree"] == B, r

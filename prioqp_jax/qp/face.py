@@ -34,13 +34,28 @@ from prioqp_jax.qp.linalg import face_backward, face_forward, face_qr
 from prioqp_jax.qp.pivot import FacePoint, box_kkt_error, scaled_kkt_error
 from prioqp_jax.qp.rows import RowQP
 
-#: QR passes (face changes) at most.
+#: QR passes (face changes: one row or bound into or out of the face each) at most, in
+#: float64.
 FACE_PASSES = 8
+#: The same in float32. There the fast path's regularized pivoting can end on a face many
+#: exchanges away from an optimal one where many dependent rows meet with large multipliers
+#: (``eps |w|`` is then no longer small), and the Gram-based safeguarded loop cannot certify
+#: such a face either. Closed-loop QPs with 16 tasks in two levels of l = 0.05 on 6 robots
+#: (80 rows, up to 41 of them active on 28 variables, multipliers up to 3e3; 15-19
+#: exchanges away): 8 passes left 4-6 of 64 INACCURATE, 16 left 2, 32 none. In float64 the
+#: safeguarded loop settles what 8 passes leave, and more passes only cost time (the lanes
+#: that do not certify hold up their QR chunk).
+LOW_PRECISION_FACE_PASSES = 32
 
 
 def low_precision(dtype) -> bool:
     """float32 (and smaller): Gram-based face solves lose ``kappa(H_aa) ulp`` in ``z``."""
     return jnp.finfo(dtype).eps > 1e-10
+
+
+def face_passes(dtype) -> int:
+    """The QR passes a face solve of ``dtype`` may take to reach an optimal face."""
+    return LOW_PRECISION_FACE_PASSES if low_precision(dtype) else FACE_PASSES
 
 
 def dependent_threshold(dtype) -> float:

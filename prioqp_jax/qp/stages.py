@@ -47,7 +47,7 @@ from jax import lax
 
 from prioqp_jax.qp.batching import run_if
 from prioqp_jax.qp.certificate import farkas_certificate, kkt_residual
-from prioqp_jax.qp.face import FACE_PASSES, box_face_solve, face_solve, low_precision
+from prioqp_jax.qp.face import box_face_solve, face_passes, face_solve, low_precision
 from prioqp_jax.qp.linalg import cho_solve, cholesky, masked_face_matrix
 from prioqp_jax.qp.pivot import box_point, principal_pivoting, reduced_dual, tableau_polish
 from prioqp_jax.qp.rows import join_multipliers, row_view, split_multipliers
@@ -72,11 +72,12 @@ FAST_MARGIN = 5.0
 #: to 4e-3 in z although its scaled KKT error is ~1e-7.
 ILL_CONDITIONED_FACE = 100.0
 #: QR passes (face changes) for such a face when the fast path certified its point (the
-#: point stays the answer if the QR does not certify one of its own). A face of dependent
-#: rows (many priority rows active at once) can take all ``FACE_PASSES`` without reaching
-#: the tolerance, at ~1 ms a pass with 80 rows over 208 variables. On 2,000 float32
-#: problems of the controller family with l in [1e-6, 0.5], 4 passes bring every point
-#: within 1e-4 of DAQP's, as 8 do; 2 or 3 leave two of them 1e-3 away.
+#: point stays the answer if the QR does not certify one of its own; an uncertified point
+#: gets :func:`prioqp_jax.qp.face.face_passes`). A face of dependent rows (many priority
+#: rows active at once) can take them all without reaching the tolerance, at ~1 ms a pass
+#: with 80 rows over 208 variables. On 2,000 float32 problems of the controller family
+#: with l in [1e-6, 0.5], 4 passes bring every point within 1e-4 of DAQP's, as 8 do; 2 or
+#: 3 leave two of them 1e-3 away.
 CERTIFIED_FACE_PASSES = 4
 #: A variable beyond a bound by at most this many ulp of ``max(|bound|, |z|_inf)`` is
 #: returned on the bound (rounding; see :func:`_result`). Maros-Meszaros QAFIRO ends with a
@@ -475,7 +476,7 @@ def qr_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneRes
         return prev._replace(stage=jnp.asarray(Stage.DONE, jnp.int32))
     w0, mh0, ml0 = _to_scaled(sq, prev)
     # a certified point only needs the QR to confirm or sharpen it, not to repair its face
-    passes = jnp.where(prev.converged, CERTIFIED_FACE_PASSES, FACE_PASSES)
+    passes = jnp.where(prev.converged, CERTIFIED_FACE_PASSES, face_passes(sq.C.dtype))
     if cfg.box:  # bounds as bounds: the QR of the face rows over the free variables
         zt, w, mu_hi, mu_lo, err = box_face_solve(sq.C, sq.d, sq.qt, sq.lo, sq.hi, sq.is_eq,
                                                   w0, mh0 > 0, ml0 > 0, cfg.tol, passes)
