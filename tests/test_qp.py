@@ -362,7 +362,7 @@ def test_float32_faces_many_exchanges_from_the_fast_paths_face_are_solved():
     robots (80 rows over 28 variables; at the start and after 10 steps of 10 ms, 64 teams at
     random starts) that came back INACCURATE with a KKT residual of 3e-4..2.5e-2: up to 41
     rows are active, dependent, with multipliers up to 3e3, and the fast path's regularized
-    face is 15-19 exchanges from an optimal one. The QR face stage reaches it in float32
+    face is 5-19 row exchanges from an optimal one. The QR face stage reaches it in float32
     (`face_passes`); DAQP (float64, on the same data) is the reference."""
     d = np.load(Path(__file__).parent / "data" / "scaling_dependent_faces_float32.npz")
     B, m = d["h"].shape

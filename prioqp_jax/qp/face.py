@@ -41,7 +41,7 @@ FACE_PASSES = 8
 #: exchanges away from an optimal one where many dependent rows meet with large multipliers
 #: (``eps |w|`` is then no longer small), and the Gram-based safeguarded loop cannot certify
 #: such a face either. Closed-loop QPs with 16 tasks in two levels of l = 0.05 on 6 robots
-#: (80 rows, up to 41 of them active on 28 variables, multipliers up to 3e3; 15-19
+#: (80 rows, up to 41 of them active on 28 variables, multipliers up to 3e3; 5-19
 #: exchanges away), 64 teams at the start and after 10 steps: 8 passes left 4-6 of the 64
 #: INACCURATE, 16 left 2, 32 none (over a whole 30-step rollout some remain). In float64 the
 #: safeguarded loop settles what 8 passes leave, and more passes only cost time (the lanes
