@@ -16,6 +16,7 @@ from prioqp_jax.qp.problems import (
     dense_family,
     reference_solve,
 )
+from prioqp_jax.qp.scaling import bound_rows
 from prioqp_jax.qp.stages import LaneData, Stage, empty_result, face_slots, warm_stage
 
 #: ``jit(vmap(solve_qp))`` on ``(P, q, G, h, A, b)``: one jitted function, so that tests of
@@ -312,6 +313,17 @@ def test_cold_start_init_equals_cold_and_scan_carry():
     assert int(its[0]) >= 1 and np.all(np.asarray(its[1:]) <= 2)
 
 
+def _with_bound_rows(d) -> QPBatch:
+    """Problems ``d`` (arrays ``P q G h lb ub`` with a leading batch axis) with their bounds
+    as rows (an absent bound: a zero row), in float64: for the reference solvers."""
+    Cb, db = jax.vmap(bound_rows)(jnp.asarray(d["lb"], jnp.float64),
+                                  jnp.asarray(d["ub"], jnp.float64))
+    B, n = d["q"].shape
+    return QPBatch(np.asarray(d["P"], np.float64), np.asarray(d["q"], np.float64),
+                   np.concatenate([d["G"], Cb], 1), np.concatenate([d["h"], db], 1),
+                   np.zeros((B, 0, n)), np.zeros((B, 0)))
+
+
 def test_montecarlo_degenerate_vertices_vs_daqp():
     """25 QPs from the 10,000-team Monte-Carlo (teams 5145, 7105, 8057 at seed 0) that used
     to come back INACCURATE: vertices with 16 active rows in 16 dimensions, one or two more
@@ -338,18 +350,13 @@ def test_montecarlo_dependent_faces_vs_daqp():
     the multipliers along the face's null space below zero and clipped them, and its error
     did not count the stationarity that broke. Solved cold, and warm from one another."""
     d = np.load(Path(__file__).parent / "data" / "montecarlo_dependent_faces.npz")
-    B, m = d["h"].shape
-    n = d["q"].shape[1]
+    B = d["h"].shape[0]
     args = [jnp.asarray(d[k]) for k in ("P", "q", "G", "h", "lb", "ub")]
     solve = jax.jit(jax.vmap(lambda P, q, G, h, lb, ub, init: solve_qp(
         P, q, G, h, lb=lb, ub=ub, init=init)))
     cold = solve(*args, None)
     warm = solve(*args, jax.tree_util.tree_map(lambda a: jnp.roll(a, 1, axis=0), cold))
-    finite = np.isfinite(d["ub"][0])
-    bound_rows = np.vstack([np.eye(n)[finite], -np.eye(n)[finite]])
-    G = np.concatenate([d["G"], np.broadcast_to(bound_rows, (B,) + bound_rows.shape)], 1)
-    h = np.concatenate([d["h"], d["ub"][:, finite], -d["lb"][:, finite]], 1)
-    batch = QPBatch(d["P"], d["q"], G, h, np.zeros((B, 0, n)), np.zeros((B, 0)))
+    batch = _with_bound_rows(d)
     for sol in (cold, warm):
         assert np.all(np.asarray(sol.status) == QPStatus.SOLVED), np.asarray(sol.status)
         assert np.all(np.asarray(sol.kkt_residual) <= 1e-9), np.asarray(sol.kkt_residual)
@@ -365,17 +372,10 @@ def test_float32_faces_many_exchanges_from_the_fast_paths_face_are_solved():
     face is 5-19 row exchanges from an optimal one. The QR face stage reaches it in float32
     (`face_passes`); DAQP (float64, on the same data) is the reference."""
     d = np.load(Path(__file__).parent / "data" / "scaling_dependent_faces_float32.npz")
-    B, m = d["h"].shape
-    n = d["q"].shape[1]
+    B = d["h"].shape[0]
     args = [jnp.asarray(d[k], jnp.float32) for k in ("P", "q", "G", "h", "lb", "ub")]
     sol = jax.jit(jax.vmap(lambda P, q, G, h, lb, ub: solve_qp(P, q, G, h, lb=lb, ub=ub)))(*args)
     assert np.all(np.asarray(sol.status) == QPStatus.SOLVED), np.asarray(sol.status)
     assert np.all(np.asarray(sol.kkt_residual) <= default_tol(jnp.float32))
-    finite = np.isfinite(d["ub"][0])  # (the inputs' speed limits; the slacks are free)
-    bound_rows = np.vstack([np.eye(n)[finite], -np.eye(n)[finite]])
-    G = np.concatenate([d["G"], np.broadcast_to(bound_rows, (B,) + bound_rows.shape)], 1)
-    h = np.concatenate([d["h"], d["ub"][:, finite], -d["lb"][:, finite]], 1)
-    batch = QPBatch(*(np.asarray(a, np.float64) for a in (d["P"], d["q"], G, h)),
-                    np.zeros((B, 0, n)), np.zeros((B, 0)))
-    r = compare_to_reference(batch, sol.z, sol.status, tol=1e-3)
+    r = compare_to_reference(_with_bound_rows(d), sol.z, sol.status, tol=1e-3)
     assert r["agree"] == B, r

@@ -390,11 +390,11 @@ def _warm_face(sq: ScaledQP, w0, mh0, ml0, cfg: Settings, slots: int):
 
 
 @partial(jax.jit, static_argnames=("cfg",))
-def _warm_result(data: LaneData, insp: Inspection, sq: ScaledQP, pt, prev: LaneResult,
+def _warm_result(data: LaneData, insp: Inspection, sq: ScaledQP, pt, iterations,
                  kept: LaneResult, cfg: Settings) -> LaneResult:
     """One lane's warm-face outcome: ``DONE`` when certified, else ``kept`` (``FAST``)."""
     ok = _certified(pt, cfg)
-    out = _result(data, insp, sq, pt.zt, pt.w, pt.mu_hi, pt.mu_lo, pt.err, prev.iterations,
+    out = _result(data, insp, sq, pt.zt, pt.w, pt.mu_hi, pt.mu_lo, pt.err, iterations,
                   ok, jnp.zeros((), bool), jnp.where(ok, Stage.DONE, Stage.FAST), cfg)
     # (a certified point is DONE; _result may also finish an uncertified one)
     return jax.tree_util.tree_map(lambda new, old: jnp.where(out.stage == Stage.DONE, new, old),
@@ -427,7 +427,7 @@ def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings,
         largest = jnp.max(jnp.sum(sq.is_eq | (w0 > 0), axis=1))
         pt = lax.switch(jnp.searchsorted(jnp.asarray(sizes), largest),
                         [at(s) for s in sizes], ops)
-    return jax.vmap(partial(_warm_result, cfg=cfg))(data, insp, sq, pt, prev,
+    return jax.vmap(partial(_warm_result, cfg=cfg))(data, insp, sq, pt, prev.iterations,
                                                     prev if kept is None else kept)
 
 
