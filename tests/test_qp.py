@@ -379,3 +379,27 @@ def test_float32_faces_many_exchanges_from_the_fast_paths_face_are_solved():
     assert np.all(np.asarray(sol.kkt_residual) <= default_tol(jnp.float32))
     r = compare_to_reference(_with_bound_rows(d), sol.z, sol.status, tol=1e-3)
     assert r["agree"] == B, r
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("batch", ["a", "b"])
+def test_float32_warm_started_closed_loop_batches_are_solved(batch):
+    """Two whole 64-team batches (the program depends on the chunk's other lanes) of the
+    same closed loop (16 go-to-goal tasks on 6 robots, two levels, l = 0.05; float32), each
+    with the warm starts of the two steps before it as the rollout passes them, at steps 11
+    and 23 of rollouts from x0 + 0.5 N(0, 1) (PRNGKey 4 and 5): 4 and 6 of the 64 came back
+    INACCURATE. A pivot that roundoff broke on the dependent priority rows went straight to
+    the safeguarded loop, and the QR face stage, given the chance, needed more than 32
+    exchanges; DAQP (float64, on the same data) is the reference."""
+    d = np.load(Path(__file__).parent / "data" / "scaling_warm_started_batches_float32.npz")
+    d = {k[2:]: d[k] for k in d.files if k.startswith(batch + "_")}
+    B = d["h"].shape[0]
+    args = [jnp.asarray(d[k]) for k in ("P", "q", "G", "h", "lb", "ub")]
+    init = tuple(QPSolution(**{f: jnp.asarray(d[f"init{i}_{f}"]) for f in QPSolution._fields})
+                 for i in range(2))
+    sol = jax.jit(jax.vmap(lambda P, q, G, h, lb, ub, init: solve_qp(
+        P, q, G, h, lb=lb, ub=ub, init=init)))(*args, init)
+    assert np.all(np.asarray(sol.status) == QPStatus.SOLVED), np.asarray(sol.status)
+    assert np.all(np.asarray(sol.kkt_residual) <= default_tol(jnp.float32))
+    r = compare_to_reference(_with_bound_rows(d), sol.z, sol.status, tol=1e-3)
+    assert r["agree"] == B, r

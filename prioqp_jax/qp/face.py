@@ -40,13 +40,15 @@ FACE_PASSES = 8
 #: The same in float32. There the fast path's regularized pivoting can end on a face many
 #: exchanges away from an optimal one where many dependent rows meet with large multipliers
 #: (``eps |w|`` is then no longer small), and the Gram-based safeguarded loop cannot certify
-#: such a face either. Closed-loop QPs with 16 tasks in two levels of l = 0.05 on 6 robots
-#: (80 rows, up to 41 of them active on 28 variables, multipliers up to 3e3; 5-19
-#: exchanges away), 64 teams at the start and after 10 steps: 8 passes left 4-6 of the 64
-#: INACCURATE, 16 left 2, 32 none (over a whole 30-step rollout some remain). In float64 the
-#: safeguarded loop settles what 8 passes leave, and more passes only cost time (the lanes
-#: that do not certify hold up their QR chunk).
-LOW_PRECISION_FACE_PASSES = 32
+#: such a face either. Closed loops with 16 tasks in two levels of l = 0.05 on 6 robots (80
+#: rows, up to 41 of them active on 28 variables, multipliers up to 1e4), 64 teams from
+#: x0 + 0.5 N(0, 1), 30 steps, 5 draws: 32 passes left 279 of the 9,600 team-steps
+#: INACCURATE, 64 left 7, 128 left 2 (512 the same 2). A pass costs only the lanes of a QR
+#: chunk that do not certify: the fast path's certified points take CERTIFIED_FACE_PASSES,
+#: and most faces certify on the first. In float64 the safeguarded loop settles what 8
+#: passes leave, and more passes only cost time (the lanes that do not certify hold up
+#: their QR chunk).
+LOW_PRECISION_FACE_PASSES = 128
 
 
 def low_precision(dtype) -> bool:

@@ -13,10 +13,9 @@ the problem still needs:
    size that holds its largest face (:func:`face_slots`).
 2. :func:`fast_stage`: principal pivoting with bounds as bounds
    (:mod:`prioqp_jax.qp.pivot`), from the warm face or from scratch, then one refinement
-   step with the tableau's face inverse. In float32 a face whose Gram matrix is
-   ill-conditioned goes to the QR stage (a Gram-based point loses ``kappa(H_aa)`` ulp); in
-   float64 so does every point it cannot certify (dependent active rows, a pivot broken by
-   roundoff).
+   step with the tableau's face inverse. Every point it cannot certify goes to the QR
+   stage (dependent active rows, a pivot broken by roundoff), in float32 also a certified
+   point of an ill-conditioned face (a Gram-based point loses ``kappa(H_aa)`` ulp).
 3. :func:`qr_stage`: the QR face solve (:mod:`prioqp_jax.qp.face`) from the fast path's own
    face.
 4. :func:`safeguard_stage`: the proximal dual active-set loop, face refinement and the
@@ -444,21 +443,20 @@ def fast_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneR
     pt = tableau_polish(sq.C, sq.qt, sq.d, sq.is_eq, pr,
                         box=(sq.lo, sq.hi) if cfg.box else None)
     fast = pr.done & _certified(pt, cfg)
+    # Everything not certified goes to the QR face solve first, also after a pivot that
+    # roundoff broke: that happens on faces of dependent rows (float64 at rest with
+    # saturated inputs: 8 rows and up to 12 bounds meet in 16 variables; float32 with 16
+    # priority rows on 16 slacks, multipliers ~1e4), where the QR stage's face exchanges
+    # finish ~70 % of such float64 lanes at a quarter of the safeguarded loop's cost; the
+    # float32 ones the safeguarded loop (through the Gram matrix) left INACCURATE
+    # (:data:`prioqp_jax.qp.face.LOW_PRECISION_FACE_PASSES`).
+    certified = fast
     if low_precision(sq.C.dtype):
+        # float32: a certified point of an ill-conditioned face goes to the QR too
         face = pr.basis[:, None] & pr.basis[None, :]
-        needs_qr = jnp.max(jnp.where(face, jnp.abs(pr.T), 0.0), initial=0.0) > ILL_CONDITIONED_FACE
-        # (an ill-conditioned face goes to the QR first even when the Gram-based point
-        # missed the tolerance: the QR point usually passes, and the QR stage hands on to
-        # the safeguarded path what it cannot certify)
-        stage = jnp.where(needs_qr & pr.done, Stage.QR,
-                          jnp.where(fast, Stage.DONE, Stage.SAFEGUARD))
-    else:
-        # Everything not certified goes to the QR face solve first, also after a pivot
-        # that roundoff broke: that happens on faces of dependent rows (at rest with
-        # saturated inputs, 8 rows and up to 12 bounds meet in 16 variables), where the QR
-        # stage's face exchanges finish ~70 % of such lanes at a quarter of the
-        # safeguarded loop's cost.
-        stage = jnp.where(fast, Stage.DONE, Stage.QR)
+        ill = jnp.max(jnp.where(face, jnp.abs(pr.T), 0.0), initial=0.0) > ILL_CONDITIONED_FACE
+        certified = fast & ~ill
+    stage = jnp.where(certified, Stage.DONE, Stage.QR)
     # (``converged`` also on a certified point sent to the QR stage: it stays the answer
     # when the QR cannot certify a point of its own)
     return _result(data, insp, sq, pt.zt, pt.w, pt.mu_hi, pt.mu_lo, pt.err,
