@@ -433,7 +433,7 @@ def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings,
 @partial(jax.jit, static_argnames=("cfg",))
 def fast_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneResult:
     """Principal pivoting from ``prev``'s face (none: a cold start), then the tableau polish
-    (module docstring). Hands on to ``QR`` or ``SAFEGUARD`` what it cannot certify."""
+    (module docstring). Hands on to ``QR`` what it cannot certify."""
     insp, sq = _prepare(data, center, cfg)
     w0, mh0, ml0 = _to_scaled(sq, prev)
     W0, fix0 = w0 > 0, ((mh0 > 0, ml0 > 0) if cfg.box else None)
