@@ -22,6 +22,9 @@ from prioqp_jax.qp.stages import LaneData, Stage, empty_result, face_slots, warm
 #: ``jit(vmap(solve_qp))`` on ``(P, q, G, h, A, b)``: one jitted function, so that tests of
 #: one shape share its compiled program.
 _vm = jax.jit(jax.vmap(solve_qp))
+#: The same on ``(P, q, G, h, lb, ub, init)`` (``init``: a batched warm start, or None).
+_vm_bounded = jax.jit(jax.vmap(lambda P, q, G, h, lb, ub, init: solve_qp(
+    P, q, G, h, lb=lb, ub=ub, init=init)))
 
 
 def _check_against_reference(batch, sol, solver="daqp", tol=1e-8, max_cert=0.015,
@@ -324,6 +327,15 @@ def _with_bound_rows(d) -> QPBatch:
                    np.zeros((B, 0, n)), np.zeros((B, 0)))
 
 
+def _assert_solved_as_daqp(d, sol, tol, ref_tol):
+    """Every problem of ``d`` (as in :func:`_with_bound_rows`) ``SOLVED`` by ``sol`` with
+    ``kkt_residual <= tol``, and ``z`` within ``ref_tol`` of DAQP's (float64, same data)."""
+    assert np.all(np.asarray(sol.status) == QPStatus.SOLVED), np.asarray(sol.status)
+    assert np.all(np.asarray(sol.kkt_residual) <= tol), np.asarray(sol.kkt_residual)
+    r = compare_to_reference(_with_bound_rows(d), sol.z, sol.status, tol=ref_tol)
+    assert r["agree"] == d["h"].shape[0], r
+
+
 def test_montecarlo_degenerate_vertices_vs_daqp():
     """25 QPs from the 10,000-team Monte-Carlo (teams 5145, 7105, 8057 at seed 0) that used
     to come back INACCURATE: vertices with 16 active rows in 16 dimensions, one or two more
@@ -350,18 +362,11 @@ def test_montecarlo_dependent_faces_vs_daqp():
     the multipliers along the face's null space below zero and clipped them, and its error
     did not count the stationarity that broke. Solved cold, and warm from one another."""
     d = np.load(Path(__file__).parent / "data" / "montecarlo_dependent_faces.npz")
-    B = d["h"].shape[0]
     args = [jnp.asarray(d[k]) for k in ("P", "q", "G", "h", "lb", "ub")]
-    solve = jax.jit(jax.vmap(lambda P, q, G, h, lb, ub, init: solve_qp(
-        P, q, G, h, lb=lb, ub=ub, init=init)))
-    cold = solve(*args, None)
-    warm = solve(*args, jax.tree_util.tree_map(lambda a: jnp.roll(a, 1, axis=0), cold))
-    batch = _with_bound_rows(d)
+    cold = _vm_bounded(*args, None)
+    warm = _vm_bounded(*args, jax.tree_util.tree_map(lambda a: jnp.roll(a, 1, axis=0), cold))
     for sol in (cold, warm):
-        assert np.all(np.asarray(sol.status) == QPStatus.SOLVED), np.asarray(sol.status)
-        assert np.all(np.asarray(sol.kkt_residual) <= 1e-9), np.asarray(sol.kkt_residual)
-        r = compare_to_reference(batch, sol.z, sol.status, tol=1e-9)
-        assert r["agree"] == B, r
+        _assert_solved_as_daqp(d, sol, tol=1e-9, ref_tol=1e-9)
 
 
 def test_float32_faces_many_exchanges_from_the_fast_paths_face_are_solved():
@@ -372,13 +377,9 @@ def test_float32_faces_many_exchanges_from_the_fast_paths_face_are_solved():
     face is 5-19 row exchanges from an optimal one. The QR face stage reaches it in float32
     (`face_passes`); DAQP (float64, on the same data) is the reference."""
     d = np.load(Path(__file__).parent / "data" / "scaling_dependent_faces_float32.npz")
-    B = d["h"].shape[0]
     args = [jnp.asarray(d[k], jnp.float32) for k in ("P", "q", "G", "h", "lb", "ub")]
-    sol = jax.jit(jax.vmap(lambda P, q, G, h, lb, ub: solve_qp(P, q, G, h, lb=lb, ub=ub)))(*args)
-    assert np.all(np.asarray(sol.status) == QPStatus.SOLVED), np.asarray(sol.status)
-    assert np.all(np.asarray(sol.kkt_residual) <= default_tol(jnp.float32))
-    r = compare_to_reference(_with_bound_rows(d), sol.z, sol.status, tol=1e-3)
-    assert r["agree"] == B, r
+    sol = _vm_bounded(*args, None)
+    _assert_solved_as_daqp(d, sol, tol=default_tol(jnp.float32), ref_tol=1e-3)
 
 
 @pytest.mark.slow
@@ -393,13 +394,8 @@ def test_float32_warm_started_closed_loop_batches_are_solved(batch):
     exchanges; DAQP (float64, on the same data) is the reference."""
     d = np.load(Path(__file__).parent / "data" / "scaling_warm_started_batches_float32.npz")
     d = {k[2:]: d[k] for k in d.files if k.startswith(batch + "_")}
-    B = d["h"].shape[0]
     args = [jnp.asarray(d[k]) for k in ("P", "q", "G", "h", "lb", "ub")]
     init = tuple(QPSolution(**{f: jnp.asarray(d[f"init{i}_{f}"]) for f in QPSolution._fields})
                  for i in range(2))
-    sol = jax.jit(jax.vmap(lambda P, q, G, h, lb, ub, init: solve_qp(
-        P, q, G, h, lb=lb, ub=ub, init=init)))(*args, init)
-    assert np.all(np.asarray(sol.status) == QPStatus.SOLVED), np.asarray(sol.status)
-    assert np.all(np.asarray(sol.kkt_residual) <= default_tol(jnp.float32))
-    r = compare_to_reference(_with_bound_rows(d), sol.z, sol.status, tol=1e-3)
-    assert r["agree"] == B, r
+    sol = _vm_bounded(*args, init)
+    _assert_solved_as_daqp(d, sol, tol=default_tol(jnp.float32), ref_tol=1e-3)
