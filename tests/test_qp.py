@@ -17,7 +17,14 @@ from prioqp_jax.qp.problems import (
     reference_solve,
 )
 from prioqp_jax.qp.scaling import bound_rows
-from prioqp_jax.qp.stages import LaneData, Stage, empty_result, face_slots, warm_stage
+from prioqp_jax.qp.stages import (
+    FAST_MARGIN,
+    LaneData,
+    Stage,
+    empty_result,
+    face_slots,
+    warm_stage,
+)
 
 #: ``jit(vmap(solve_qp))`` on ``(P, q, G, h, A, b)``: one jitted function, so that tests of
 #: one shape share its compiled program.
@@ -246,16 +253,27 @@ def test_a_chunks_warm_faces_are_solved_at_its_largest_face_size(bounds):
     # the last lane's warm start has every row on its face: the chunk is solved at 38
     y_all = jnp.concatenate([cold.y_ineq[small], jnp.ones((1, k))])
     at38 = warm_stage(*chunk_of(lanes, y_all), cfg=cfg)
-    done = np.asarray(at16.stage) == Stage.DONE
+    done16 = np.asarray(at16.stage) == Stage.DONE
+    done38 = np.asarray(at38.stage[:-1]) == Stage.DONE
     # (a face of dependent rows goes on to the fast path: here 1 of the 12 without bounds,
-    # 5 with them, at either size)
-    assert done.sum() >= (6 if bounds else 10)
-    np.testing.assert_array_equal(at16.stage, at38.stage[:-1])
-    np.testing.assert_allclose(at16.z[done], cold.z[small][done], rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(at16.z, at38.z[:-1], rtol=1e-10, atol=1e-10)
+    # 5 or 6 with them)
+    assert done16.sum() >= (6 if bounds else 10)
+    # The two sizes' systems round differently, so a lane whose scaled error is at the
+    # certification threshold may be certified at one size only (with bounds, one lane
+    # at 1.8e-13 and 5.7e-13 against 5e-13 on an AVX-512 CPU at the suite's XLA flags).
+    # Any other lane has one outcome; a certified lane's error is on the result.
+    differ = done16 != done38
+    certified_err = np.where(done16, np.asarray(at16.err), np.asarray(at38.err[:-1]))
+    threshold = FAST_MARGIN * cfg.tol
+    assert differ.sum() <= 1 and np.all(certified_err[differ] >= threshold / 10), (
+        done16, done38, certified_err)
+    for done, at in ((done16, at16.z), (done38, at38.z[:-1])):
+        np.testing.assert_allclose(at[done], cold.z[small][done], rtol=1e-9, atol=1e-9)
+    same = ~differ
+    np.testing.assert_allclose(at16.z[same], at38.z[:-1][same], rtol=1e-10, atol=1e-10)
     # (the family repeats priority rows, so only the multipliers' sum G'y is unique)
     force16, force38 = (jnp.einsum("bkn,bk->bn", G[small], y) for y in (at16.y, at38.y[:-1]))
-    np.testing.assert_allclose(force16, force38, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(force16[same], force38[same], rtol=1e-10, atol=1e-9)
 
 
 def test_older_warm_starts_are_tried_in_turn():
