@@ -221,7 +221,8 @@ def test_a_chunks_warm_faces_are_solved_at_its_largest_face_size(bounds):
     """The warm stage gathers a chunk's faces into the smallest of ``face_slots(k)`` that
     holds its largest face. With 38 rows (sizes 16, 32, 38), a chunk of faces of at most 16
     rows is solved at 16; the same lanes beside one face of every row are solved at 38:
-    both give each lane the same outcome, and a certified point is the cold solve's."""
+    both give each lane the same outcome (but a lane at the certification threshold), and
+    a certified point is the cold solve's."""
     rng = np.random.default_rng(3)
     batch = controller_family(rng, 48, 3, 8)
     P, q, G, h = (jnp.asarray(a) for a in (batch.P, batch.q, batch.G, batch.h))
