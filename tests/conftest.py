@@ -6,18 +6,26 @@ import functools
 import os
 from pathlib import Path
 
-# XLA compilation is most of the suite's time (a solve_qp program: ~2 s to trace, ~6 s to
+# XLA compilation is most of the suite's time (a solve_qp program: ~2 s to trace, ~4 s to
 # compile; a closed-loop rollout ~15 s). JAX's persistent compilation cache keeps every
-# program that took over a second on disk, so a program compiled by one test worker, by
-# a subprocess, or again after `jax.clear_caches()` below is loaded instead (6.7 s -> 2.0 s
-# for a solve_qp program), and so is every program of an earlier run on this machine.
-# The key is the program and the compiler's flags and version: a change to the code is a
-# new entry. Environment variables, so that the tests' subprocesses use it too; set
-# JAX_ENABLE_COMPILATION_CACHE=false to run without it.
+# program on disk, so a program compiled by one test worker, by a subprocess, or again
+# after `jax.clear_caches()` below is loaded instead (6.7 s -> 2.0 s for a solve_qp
+# program), and so is every program of an earlier run on this machine: also the ~2,000
+# small programs of eager operations, each ~15 ms to compile (`-m "not slow"` with a
+# filled cache, two alternating runs each, 2026-12-24: compilation and cache loads took 68
+# and 41 test-seconds instead of 84 and 85 when only programs over a second were kept; from
+# an empty cache the same). The key is the program and the compiler's flags and version: a
+# change to the code is a new entry. Environment variables, so that the tests'
+# subprocesses use it too; set JAX_ENABLE_COMPILATION_CACHE=false to run without it.
+# The cache's size is capped by pruning it when a session starts (below), not by JAX's
+# own limit: with a limit, JAX's every write lists and reads the whole directory (~80 ms
+# a write at ~4,000 entries: more than compiling a small program anew).
 _CACHE_DIR = Path(__file__).resolve().parents[1] / ".cache" / "jax-compilation"
+#: The default cache folder's size after pruning, bytes (the whole suite's programs:
+#: ~110 MB; each change to the solver adds its programs anew).
+CACHE_MAX_BYTES = 4 * 2**30
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_CACHE_DIR))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 * 2**30))  # LRU, bytes
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 # XLA's CPU compiler at its lowest optimization level and with its older fusion emitters:
 # a solve_qp program (n = 8, m = 10, batch 64) compiles in 6 s instead of 18 s (and runs in
@@ -64,6 +72,34 @@ def _map_limit() -> int:
             return int(f.read())
     except (OSError, ValueError):
         return 65530
+
+
+def prune_cache(folder: Path, max_bytes: int) -> int:
+    """Delete the oldest-written files of ``folder`` until the rest hold at most
+    ``max_bytes``; returns the bytes deleted (0 if the folder does not exist)."""
+    try:
+        files = [(f.stat(), f) for f in folder.iterdir() if f.is_file()]
+    except OSError:  # no cache yet
+        return 0
+    total = sum(st.st_size for st, _ in files)
+    deleted = 0
+    for st, f in sorted(files, key=lambda sf: sf[0].st_mtime):
+        if total - deleted <= max_bytes:
+            break
+        try:
+            f.unlink()
+            deleted += st.st_size
+        except OSError:  # removed by another process meanwhile
+            pass
+    return deleted
+
+
+def pytest_sessionstart(session):
+    """Cap the default compilation cache folder (in the controlling process only, before
+    any worker runs)."""
+    if not hasattr(session.config, "workerinput") and \
+            os.environ["JAX_COMPILATION_CACHE_DIR"] == str(_CACHE_DIR):
+        prune_cache(_CACHE_DIR, CACHE_MAX_BYTES)
 
 
 @pytest.fixture(autouse=True)
