@@ -17,14 +17,7 @@ from prioqp_jax.qp.problems import (
     reference_solve,
 )
 from prioqp_jax.qp.scaling import bound_rows
-from prioqp_jax.qp.stages import (
-    FAST_MARGIN,
-    LaneData,
-    Stage,
-    empty_result,
-    face_slots,
-    warm_stage,
-)
+from prioqp_jax.qp.stages import LaneData, Stage, empty_result, face_slots, warm_stage
 
 #: ``jit(vmap(solve_qp))`` on ``(P, q, G, h, A, b)``: one jitted function, so that tests of
 #: one shape share its compiled program.
@@ -265,8 +258,7 @@ def test_a_chunks_warm_faces_are_solved_at_its_largest_face_size(bounds):
     # Any other lane has one outcome; a certified lane's error is on the result.
     differ = done16 != done38
     certified_err = np.where(done16, np.asarray(at16.err), np.asarray(at38.err[:-1]))
-    threshold = FAST_MARGIN * cfg.tol
-    assert differ.sum() <= 1 and np.all(certified_err[differ] >= threshold / 10), (
+    assert differ.sum() <= 1 and np.all(certified_err[differ] >= cfg.certified_error / 10), (
         done16, done38, certified_err)
     for done, at in ((done16, at16.z), (done38, at38.z[:-1])):
         np.testing.assert_allclose(at[done], cold.z[small][done], rtol=1e-9, atol=1e-9)

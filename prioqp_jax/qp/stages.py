@@ -123,6 +123,12 @@ class Settings(NamedTuple):
     bound_rows: bool
     accept: float = 0.0
 
+    @property
+    def certified_error(self) -> float:
+        """The scaled KKT error up to which a stage certifies its point:
+        ``FAST_MARGIN * tol``."""
+        return FAST_MARGIN * self.tol
+
 
 class LaneData(NamedTuple):
     """One problem: ``P (n,)`` or ``(n, n)``, ``q (n,)``, ``G (m, n)``, ``h (m,)``, ``A (p, n)``,
@@ -311,9 +317,10 @@ def face_row_scale(M, z, active):
     return jnp.max(ratio, axis=0, initial=0.0)
 
 
-def _certified(pt, cfg: Settings):
-    return (pt.err <= FAST_MARGIN * cfg.tol) & jnp.all(jnp.isfinite(pt.zt)) \
-        & jnp.all(jnp.isfinite(pt.w))
+def _certified(err, zt, w, cfg: Settings):
+    """A stage's point ``(zt, w)`` of scaled KKT error ``err`` is certified: finite, and
+    ``err`` within :attr:`Settings.certified_error`."""
+    return (err <= cfg.certified_error) & jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(w))
 
 
 def face_slots(k: int) -> tuple[int, ...]:
@@ -392,7 +399,7 @@ def _warm_face(sq: ScaledQP, w0, mh0, ml0, cfg: Settings, slots: int):
 def _warm_result(data: LaneData, insp: Inspection, sq: ScaledQP, pt, iterations,
                  kept: LaneResult, cfg: Settings) -> LaneResult:
     """One lane's warm-face outcome: ``DONE`` when certified, else ``kept`` (``FAST``)."""
-    ok = _certified(pt, cfg)
+    ok = _certified(pt.err, pt.zt, pt.w, cfg)
     out = _result(data, insp, sq, pt.zt, pt.w, pt.mu_hi, pt.mu_lo, pt.err, iterations,
                   ok, jnp.zeros((), bool), jnp.where(ok, Stage.DONE, Stage.FAST), cfg)
     # (a certified point is DONE; _result may also finish an uncertified one)
@@ -442,7 +449,7 @@ def fast_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneR
                             max_pivots=max(cfg.max_iter // 2, 1), box=box, fix0=fix0)
     pt = tableau_polish(sq.C, sq.qt, sq.d, sq.is_eq, pr,
                         box=(sq.lo, sq.hi) if cfg.box else None)
-    fast = pr.done & _certified(pt, cfg)
+    fast = pr.done & _certified(pt.err, pt.zt, pt.w, cfg)
     # Everything not certified goes to the QR face solve first, also after a pivot that
     # roundoff broke: that happens on faces of dependent rows (float64 at rest with
     # saturated inputs: 8 rows and up to 12 bounds meet in 16 variables; float32 with 16
@@ -481,7 +488,7 @@ def qr_stage(data: LaneData, center, prev: LaneResult, cfg: Settings) -> LaneRes
     else:
         zt, w, err = face_solve(row_view(sq, False), w0, cfg.tol, passes)
         mu_hi = mu_lo = jnp.zeros_like(zt)
-    ok = (err <= FAST_MARGIN * cfg.tol) & jnp.all(jnp.isfinite(zt)) & jnp.all(jnp.isfinite(w))
+    ok = _certified(err, zt, w, cfg)
     out = _result(data, insp, sq, zt, w, mu_hi, mu_lo, err, prev.iterations, ok,
                   jnp.zeros((), bool), jnp.where(ok, Stage.DONE, Stage.SAFEGUARD), cfg)
     # not certified: a certified fast-path point (float32, ill-conditioned face) is the
