@@ -243,10 +243,10 @@ def test_a_chunks_warm_faces_are_solved_at_its_largest_face_size(bounds):
         return data, jnp.zeros((len(idx), n)), prev
 
     cfg = solve_settings(P.dtype, k, 0, n, bounds, False).stages
-    at16 = warm_stage(*chunk_of(small, cold.y_ineq[small]), cfg=cfg)
+    at16 = warm_stage(*chunk_of(small, cold.y_ineq[small]), cfg=cfg).result
     # the last lane's warm start has every row on its face: the chunk is solved at 38
     y_all = jnp.concatenate([cold.y_ineq[small], jnp.ones((1, k))])
-    at38 = warm_stage(*chunk_of(lanes, y_all), cfg=cfg)
+    at38 = warm_stage(*chunk_of(lanes, y_all), cfg=cfg).result
     done16 = np.asarray(at16.stage) == Stage.DONE
     done38 = np.asarray(at38.stage[:-1]) == Stage.DONE
     # (a face of dependent rows goes on to the fast path: here 1 of the 12 without bounds,
@@ -294,6 +294,46 @@ def test_older_warm_starts_are_tried_in_turn():
         solve_qp_batch(*data, init=(far, far._replace(z=far.z[:, :2])))
     with pytest.raises(ValueError, match="init"):
         solve_qp(*[d[0] for d in data], init=())
+
+
+def test_warm_faces_take_active_set_steps_to_a_nearby_face():
+    """A warm face that is wrong only in which inputs sit at their bounds (a closed loop's
+    step where saturated inputs leave or reach a bound) is not certified as it is, but an
+    active-set step from its point reaches the optimal face: such problems are solved in
+    the warm stage, without a pivot (0 iterations), at the cold solve's point."""
+    rng = np.random.default_rng(0)
+    B, n, m = 64, 8, 5
+    P = jnp.asarray(rng.uniform(0.5, 2.0, (B, n)))
+    G = jnp.asarray(rng.normal(size=(B, m, n)))
+    h = jnp.asarray(rng.normal(size=(B, m)) + 0.3)
+    q = jnp.asarray(2 * rng.normal(size=(B, n)))
+    lb, ub = -0.5 * jnp.ones((B, n)), 0.5 * jnp.ones((B, n))
+    before = solve_qp_batch(P, q, G, h, lb=lb, ub=ub)
+    q = q + 0.3 * jnp.asarray(rng.normal(size=q.shape))  # the next step's problem
+    cold = solve_qp_batch(P, q, G, h, lb=lb, ub=ub)
+    warm = solve_qp_batch(P, q, G, h, lb=lb, ub=ub, init=before)
+    np.testing.assert_array_equal(warm.status, cold.status)
+    solved = (np.asarray(cold.status) == QPStatus.SOLVED) & (np.asarray(before.status)
+                                                             == QPStatus.SOLVED)
+    np.testing.assert_allclose(warm.z[solved], cold.z[solved], rtol=1e-9, atol=1e-9)
+
+    def at_bounds(s):
+        return np.concatenate([np.asarray(s.y_lb) > 0, np.asarray(s.y_ub) > 0], axis=1)
+
+    same_rows = np.all((np.asarray(before.y_ineq) > 0) == (np.asarray(cold.y_ineq) > 0), axis=1)
+    moved = solved & same_rows & np.any(at_bounds(before) != at_bounds(cold), axis=1)
+    assert moved.sum() >= 15  # (22 of the 64)
+    # the old face as it is: not certified on any of them
+    data = LaneData(P, q, G, h, jnp.zeros((B, 0, n)), jnp.zeros((B, 0)), lb, ub)
+    blank = jax.vmap(lambda s: empty_result(n, m, P.dtype, s))(
+        jnp.full((B,), Stage.FAST, jnp.int32))
+    prev = blank._replace(z=before.z, y=before.y_ineq, y_lb=before.y_lb, y_ub=before.y_ub)
+    cfg = solve_settings(P.dtype, m, 0, n, True, False).stages
+    as_it_is = warm_stage(data, jnp.zeros((B, n)), prev, cfg=cfg)
+    assert not np.any(np.asarray(as_it_is.result.stage)[moved] == Stage.DONE)
+    # its active-set steps: most of them without a pivot (19 of 22)
+    no_pivot = np.asarray(warm.iterations) == 0
+    assert no_pivot[moved].sum() >= 0.75 * moved.sum(), (no_pivot[moved], moved.sum())
 
 
 def test_no_recompile_on_new_data():

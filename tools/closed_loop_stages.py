@@ -4,11 +4,12 @@
 QP of that step is then solved warm-started from the two previous steps' solutions, as the
 closed loop does (``solve_qp_batch(..., init=(newest, older))``), and its stages
 (:mod:`prioqp_jax.qp.stages`) are run one by one on the lanes that reach them: the newest
-face on every lane, the older face on the lanes the newest did not finish, then the fast
-path, the QR face stage and the safeguarded stage, each on its lanes in the driver's
-chunk width (:mod:`prioqp_jax.qp.driver`), one call per stage. Answers first: the
-warm-started solve's statuses, its largest distance to a cold solve, and the
-stage-by-stage point's distance to the solve's. Then, per stage, the lanes it gets and
+face on every lane, its active-set steps on the lanes it did not finish, the older face
+and its steps on the lanes still unfinished, then the fast path, the QR face stage and
+the safeguarded stage, each on its lanes in the driver's chunk width
+(:mod:`prioqp_jax.qp.driver`), one call per stage. Answers first: the warm-started solve's
+statuses, its largest distance to a cold solve, and the stage-by-stage point's distance to
+the solve's. Then, per stage, the lanes it gets and
 finishes, its seconds and their share of the whole warm-started solve's (best of
 ``--rounds`` each; the driver's gathers and the solution's assembly are the rest). Writes
 ``closed_loop_stages.json``.
@@ -22,7 +23,6 @@ import argparse
 import dataclasses
 import os
 import time
-from functools import partial
 
 import jax
 
@@ -40,7 +40,7 @@ from prioqp_jax.paper.montecarlo import (  # noqa: E402
 )
 from prioqp_jax.qp import QPStatus, solve_qp_batch, solve_settings  # noqa: E402
 from prioqp_jax.qp.batching import chunked  # noqa: E402
-from prioqp_jax.qp.driver import QR_CHUNK, SAFEGUARD_CHUNK  # noqa: E402
+from prioqp_jax.qp.driver import QR_CHUNK, SAFEGUARD_CHUNK, WARM_FACE_STEPS  # noqa: E402
 from prioqp_jax.qp.stages import (  # noqa: E402
     LaneData,
     Stage,
@@ -133,11 +133,18 @@ def main():
     def run(fn, lanes, prev, width):
         """``fn`` from ``prev`` on ``lanes`` (indices), in chunks of ``width`` as the driver
         runs it (``lax.map`` over the chunks, one call): the results and the seconds."""
-        # (the warm stage takes a chunk itself: it sizes the chunk's face systems)
-        one = (partial(fn, cfg=cfg) if fn is warm_stage
-               else jax.vmap(lambda d, c, p: fn(d, c, p, cfg=cfg)))
+        one = jax.vmap(lambda d, c, p: fn(d, c, p, cfg=cfg))
         f = jax.jit(lambda *a: chunked(one, a, width))
         sub = jax.tree_util.tree_map(lambda a: a[lanes], (data, center, prev))
+        return f(*sub), best_time(f, *sub, rounds=args.rounds)
+
+    def run_warm(lanes, face, kept):
+        """The warm stage from ``face`` on ``lanes``, keeping ``kept`` where it fails, in the
+        driver's chunks (the stage takes a chunk itself: it sizes the chunk's face
+        systems): its :class:`WarmOutcome` and the seconds."""
+        f = jax.jit(lambda *a: chunked(
+            lambda d, c, p, k: warm_stage(d, c, p, cfg=cfg, kept=k), a, chunk))
+        sub = jax.tree_util.tree_map(lambda a: a[lanes], (data, center, face, kept))
         return f(*sub), best_time(f, *sub, rounds=args.rounds)
 
     def scatter(lanes, idx, out):
@@ -152,18 +159,25 @@ def main():
         done = int(np.sum(np.asarray(out.stage) == Stage.DONE))
         rows.append(dict(stage=name, lanes=int(len(lanes)), finished=done, chunk=width,
                          seconds=seconds, share=seconds / t_whole))
-        print(f"{name:>14}: {len(lanes):6d} lanes, {done:6d} finished, chunks of {width:2d}: "
+        print(f"{name:>20}: {len(lanes):6d} lanes, {done:6d} finished, chunks of {width:2d}: "
               f"{seconds * 1e3:7.2f} ms, {100 * seconds / t_whole:5.1f} % of the whole solve")
 
-    lanes, s = run(warm_stage, every, start(init[0]), chunk)
-    record("newest face", every, lanes, s, chunk)
-    todo = every[np.asarray(lanes.stage) != Stage.DONE]
-    if todo.size:
-        out, s = run(warm_stage, todo, start(init[1]), chunk)
-        record("older face", todo, out, s, chunk)
-        # (a lane that neither face finishes goes on from the newest face's warm start)
-        done = np.nonzero(np.asarray(out.stage) == Stage.DONE)[0]
-        lanes = scatter(lanes, todo[done], jax.tree_util.tree_map(lambda a: a[done], out))
+    # the driver's warm attempts: each face, then its active-set steps on the lanes it did
+    # not finish (a lane that no face finishes goes on from the newest warm start)
+    lanes = start(init[0])
+    moved = np.zeros(B, bool)
+    for i, name in enumerate(("newest face", "older face")):
+        face = start(init[i])
+        for step in range(1 + WARM_FACE_STEPS):
+            unfinished = np.asarray(lanes.stage) != Stage.DONE
+            todo = every if i == step == 0 else every[unfinished & ((step == 0) | moved)]
+            if not todo.size:
+                continue
+            out, s = run_warm(todo, face, lanes)
+            record(name if step == 0 else f"{name}, step {step}", todo, out.result, s, chunk)
+            lanes = scatter(lanes, todo, out.result)
+            face = scatter(face, todo, out.next_face)
+            moved[todo] = np.asarray(out.moved)
     for name, fn, code, width in (("fast path", fast_stage, Stage.FAST, chunk),
                                   ("QR face stage", qr_stage, Stage.QR, min(chunk, QR_CHUNK)),
                                   ("safeguarded", safeguard_stage, Stage.SAFEGUARD,

@@ -7,8 +7,11 @@ through its batching rule; a single ``solve_qp`` is a batch of one):
    are read once per stage, while they are in cache) and checks its point on the original
    problem (:mod:`prioqp_jax.qp.certificate`).
 2. *Warm faces* (warm starts only): every problem, batch-wide, no loop
-   (:func:`prioqp_jax.qp.stages.warm_stage`); with several warm starts, each older face
-   on the problems whose newer ones failed (gathered, as below).
+   (:func:`prioqp_jax.qp.stages.warm_stage`); on the problems a face does not finish,
+   up to ``WARM_FACE_STEPS`` primal-dual active-set steps from it (each the face its point
+   points to: rows it violates enter, rows with negative multipliers leave, inputs that
+   reach or leave a bound are fixed or freed), then each older face with its steps
+   (gathered, as below).
 3. *Fast path*: principal pivoting, 4. *QR face solves* and 5. the *safeguarded path*,
    each on the problems that need it only, in chunks of ``chunk`` problems (the two rare
    stages: ``QR_CHUNK`` and ``SAFEGUARD_CHUNK``) gathered from the batch
@@ -52,6 +55,7 @@ from prioqp_jax.qp.stages import (
     LaneResult,
     Settings,
     Stage,
+    WarmOutcome,
     empty_result,
     fast_stage,
     join_rows,
@@ -71,6 +75,9 @@ from prioqp_jax.qp.stages import (
 #: round differently, and those faces are ill-conditioned.)
 QR_CHUNK = 32
 SAFEGUARD_CHUNK = 4
+#: Primal-dual active-set steps tried from each warm face on the problems it does not
+#: finish (:func:`prioqp_jax.qp.stages.next_face`), each on those problems only.
+WARM_FACE_STEPS = 2
 
 
 class SolveSettings(NamedTuple):
@@ -119,19 +126,27 @@ def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
             return lanes._replace(z=c.z, y=y, y_lb=zero if bound_rows else c.y_lb,
                                   y_ub=zero if bound_rows else c.y_ub)
 
-        def try_candidate(i, lanes):
-            # 2. the previous faces: the newest batch-wide, each older one on the problems
-            # whose newer faces failed (those keep the newest as the fast path's warm start)
-            todo = (i == 0) | (lanes.stage != Stage.DONE)
+        def attempt(t, carry):
+            # 2. the previous faces: the newest batch-wide, then WARM_FACE_STEPS active-set
+            # steps from it on the problems it did not finish, then each older face and its
+            # steps on the problems still unfinished (those keep the newest as the fast
+            # path's warm start)
+            lanes, face, moved = carry  # a WarmOutcome of the whole batch
+            i, step = t // (1 + WARM_FACE_STEPS), t % (1 + WARM_FACE_STEPS)
+            fresh = step == 0
+            todo = (t == 0) | ((lanes.stage != Stage.DONE) & (fresh | moved))
             candidate = jax.tree_util.tree_map(lambda a: a[i], candidates)
-            # (a lane a candidate does not finish keeps what it had)
+            face = jax.tree_util.tree_map(lambda c, f: jnp.where(fresh, c, f), candidate, face)
+            # (a lane a face does not finish keeps what it had)
             return for_lanes(lambda a: warm_stage(*a[:3], cfg=cfg, kept=a[3]),
-                             (data, center, candidate, lanes), lanes, todo, chunk)
+                             (data, center, face, lanes), WarmOutcome(lanes, face, moved), todo,
+                             chunk)
 
-        # (one loop over the candidates, newest first: the warm stage is compiled once)
+        # (one loop over the faces, newest first: the warm stage is compiled once)
         candidates = jax.tree_util.tree_map(lambda *c: jnp.stack(c), *map(start, init))
-        lanes = jax.lax.fori_loop(0, len(init), try_candidate,
-                                  jax.tree_util.tree_map(lambda a: a[0], candidates))
+        newest = jax.tree_util.tree_map(lambda a: a[0], candidates)
+        lanes = jax.lax.fori_loop(0, len(init) * (1 + WARM_FACE_STEPS), attempt,
+                                  WarmOutcome(newest, newest, jnp.zeros((B,), bool))).result
 
     def stage(lanes, center, fn, code, size):
         """``fn`` on the problems at stage ``code``, in chunks of ``size``."""

@@ -10,7 +10,10 @@ the problem still needs:
    and the variables at a bound -- solved as it is, by one factorization of the reduced
    system and a certificate. No loop: in a closed loop the face rarely changes, and every
    problem of a chunk costs the same, the chunk's face systems gathered into the smallest
-   size that holds its largest face (:func:`face_slots`).
+   size that holds its largest face (:func:`face_slots`). It also returns the face one
+   primal-dual active-set step takes from its point (:func:`next_face`), which the driver
+   solves the same way on the problems it did not certify: where saturated inputs reach
+   or leave their bounds between two steps of a closed loop.
 2. :func:`fast_stage`: principal pivoting with bounds as bounds
    (:mod:`prioqp_jax.qp.pivot`), from the warm face or from scratch, then one refinement
    step with the tableau's face inverse. Every point it cannot certify goes to the QR
@@ -348,6 +351,10 @@ def _warm_face(sq: ScaledQP, w0, mh0, ml0, cfg: Settings, slots: int):
     with a positive bound multiplier at their bound): the reduced face system factored
     once, its multipliers, then one refinement step from the point's own slacks.
 
+    Returns ``(point, rows (k,), at_hi (n,), at_lo (n,))``: the
+    :class:`~prioqp_jax.qp.pivot.FacePoint` and the face a primal-dual active-set step
+    takes from it (:func:`next_face`).
+
     ``slots``: the face's rows are gathered, in index order, into a ``(slots, slots)``
     system (at least the face's size; the empty slots hold the identity); ``slots = k`` is
     the ``(k, k)`` system with the identity off the face. The system costs
@@ -392,7 +399,31 @@ def _warm_face(sq: ScaledQP, w0, mh0, ml0, cfg: Settings, slots: int):
     pt = box_point(sq.C, sq.d, sq.qt, sq.lo, sq.hi, sq.is_eq, w, fix_hi, fix_lo)
     w2 = w - scatter(solve(gather(sq.d - sq.C @ pt.zt)))
     pt2 = box_point(sq.C, sq.d, sq.qt, sq.lo, sq.hi, sq.is_eq, w2, fix_hi, fix_lo)
-    return jax.tree_util.tree_map(lambda x, y: jnp.where(pt2.err < pt.err, x, y), pt2, pt)
+    pt = jax.tree_util.tree_map(lambda x, y: jnp.where(pt2.err < pt.err, x, y), pt2, pt)
+    return (pt, *next_face(sq, pt, a, cfg))
+
+
+def next_face(sq: ScaledQP, pt, rows, cfg: Settings):
+    """The face one primal-dual active-set step takes from the point ``pt`` of the face
+    ``rows`` (``(k,)`` bool, with its fixed variables): ``(rows, at_hi, at_lo)``.
+
+    A face row stays while its multiplier is positive, a row off the face enters where the
+    point violates it; a variable is at its upper bound where the unconstrained minimizer
+    of the Lagrangian, ``zhat = -(q~ + C~'w)``, lies above it (for a fixed variable: where
+    its multiplier ``zhat - hi`` is positive), at its lower bound where ``zhat`` lies below.
+    This is the active-set step of Hintermueller, Ito and Kunisch (2002), a semismooth
+    Newton step on the KKT conditions: from a face near the optimal one (a closed loop's
+    previous step, where saturated inputs leave or reach their bounds) it reaches the
+    optimal face in one or two steps.
+    """
+    s = sq.d - sq.C @ pt.zt
+    rows = sq.is_eq | (rows & (pt.w > 0)) | (~rows & (s < 0))
+    if not cfg.box:
+        none = jnp.zeros_like(sq.qt, bool)
+        return rows, none, none
+    zhat = -(sq.qt + sq.C.T @ pt.w)
+    at_hi = zhat > sq.hi
+    return rows, at_hi, (zhat < sq.lo) & ~at_hi
 
 
 @partial(jax.jit, static_argnames=("cfg",))
@@ -407,14 +438,33 @@ def _warm_result(data: LaneData, insp: Inspection, sq: ScaledQP, pt, iterations,
                                   out, kept._replace(stage=out.stage))
 
 
+class WarmOutcome(NamedTuple):
+    """What :func:`warm_stage` returns for a chunk of lanes.
+
+    Attributes:
+        result: the :class:`LaneResult` (``DONE`` when the face's point is certified,
+            else ``kept`` at stage ``FAST``).
+        next_face: a :class:`LaneResult` whose positive multipliers mark the face one
+            primal-dual active-set step takes from the face's point (:func:`next_face`):
+            the next warm face to try on a lane that was not certified.
+        moved: ``(chunk,)`` bool, ``next_face`` differs from the face just solved (never
+            from a face without inequality rows or bounds: a cold start).
+    """
+
+    result: LaneResult
+    next_face: LaneResult
+    moved: jax.Array
+
+
 def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings,
-               kept: LaneResult | None = None) -> LaneResult:
+               kept: LaneResult | None = None) -> WarmOutcome:
     """Solve the face of ``prev`` on a *chunk* of lanes (every argument with a leading lane
     axis; unlike the other stages, which take one lane): its positive multipliers and
     equality rows, its variables with a positive bound multiplier, by one Cholesky
     factorization of the reduced face system plus one refinement step; ``DONE`` when
     certified, else ``kept`` (default ``prev``, whose multipliers are then the fast path's
-    warm start) at stage ``FAST``.
+    warm start) at stage ``FAST``. Also the face an active-set step takes from the point
+    (:class:`WarmOutcome`), which the driver tries next where this one failed.
 
     The chunk's face systems are solved at the smallest of :func:`face_slots` that holds
     its largest face (``lax.switch`` on the chunk, so one size's work runs): in a closed
@@ -427,14 +477,26 @@ def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings,
         return lambda ops: jax.vmap(partial(_warm_face, cfg=cfg, slots=slots))(*ops)
 
     ops = (sq, w0, mh0, ml0)
+    rows = sq.is_eq | (w0 > 0)
     if len(sizes) == 1:
-        pt = at(sizes[0])(ops)
+        pt, rows2, hi2, lo2 = at(sizes[0])(ops)
     else:
-        largest = jnp.max(jnp.sum(sq.is_eq | (w0 > 0), axis=1))
-        pt = lax.switch(jnp.searchsorted(jnp.asarray(sizes), largest),
-                        [at(s) for s in sizes], ops)
-    return jax.vmap(partial(_warm_result, cfg=cfg))(data, insp, sq, pt, prev.iterations,
-                                                    prev if kept is None else kept)
+        largest = jnp.max(jnp.sum(rows, axis=1))
+        pt, rows2, hi2, lo2 = lax.switch(jnp.searchsorted(jnp.asarray(sizes), largest),
+                                         [at(s) for s in sizes], ops)
+    result = jax.vmap(partial(_warm_result, cfg=cfg))(data, insp, sq, pt, prev.iterations,
+                                                      prev if kept is None else kept)
+    # (from a warm start without a face, such as cold_start's, the fast path's pivots are
+    # the cold solve, and its point is the cold solve's bit for bit)
+    started = (jnp.any((w0 > 0) & ~sq.is_eq, axis=1) | jnp.any(mh0 > 0, axis=1)
+               | jnp.any(ml0 > 0, axis=1))
+    moved = started & (jnp.any(rows2 != rows, axis=1) | jnp.any(hi2 != (mh0 > 0), axis=1)
+                       | jnp.any(lo2 != (ml0 > 0), axis=1))
+    dtype = prev.y.dtype
+    # (the driver reads a warm start's face from the signs of its multipliers only)
+    marker = prev._replace(y=rows2.astype(dtype), y_lb=lo2.astype(dtype),
+                           y_ub=hi2.astype(dtype))
+    return WarmOutcome(result, marker, moved)
 
 
 @partial(jax.jit, static_argnames=("cfg",))
