@@ -412,9 +412,10 @@ def next_face(sq: ScaledQP, pt, rows, cfg: Settings):
     of the Lagrangian, ``zhat = -(q~ + C~'w)``, lies above it (for a fixed variable: where
     its multiplier ``zhat - hi`` is positive), at its lower bound where ``zhat`` lies below.
     This is the active-set step of Hintermueller, Ito and Kunisch (2002), a semismooth
-    Newton step on the KKT conditions: from a face near the optimal one (a closed loop's
-    previous step, where saturated inputs leave or reach their bounds) it reaches the
-    optimal face in one or two steps.
+    Newton step on the KKT conditions. From a closed loop's previous face, where saturated
+    inputs reach or leave their bounds, two such steps finish about half of the problems
+    whose warm face fails (the Monte-Carlo study mid-motion, ``tools/closed_loop_stages.py``),
+    without a pivot; the others go on to the fast path.
     """
     s = sq.d - sq.C @ pt.zt
     rows = sq.is_eq | (rows & (pt.w > 0)) | (~rows & (s < 0))
