@@ -298,9 +298,10 @@ def test_older_warm_starts_are_tried_in_turn():
 
 def test_warm_faces_take_active_set_steps_to_a_nearby_face():
     """A warm face that is wrong only in which inputs sit at their bounds (a closed loop's
-    step where saturated inputs leave or reach a bound) is not certified as it is, but an
-    active-set step from its point reaches the optimal face: such problems are solved in
-    the warm stage, without a pivot (0 iterations), at the cold solve's point."""
+    step where saturated inputs leave or reach a bound) is not certified as it is; the
+    active-set steps from its point reach the optimal face on most such problems, which
+    are then solved in the warm stage, without a pivot (0 iterations). Every problem keeps
+    the cold solve's status and point."""
     rng = np.random.default_rng(0)
     B, n, m = 64, 8, 5
     P = jnp.asarray(rng.uniform(0.5, 2.0, (B, n)))
