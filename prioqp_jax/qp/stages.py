@@ -351,7 +351,7 @@ def _warm_face(sq: ScaledQP, w0, mh0, ml0, cfg: Settings, slots: int):
     with a positive bound multiplier at their bound): the reduced face system factored
     once, its multipliers, then one refinement step from the point's own slacks.
 
-    Returns ``(point, rows (k,), at_hi (n,), at_lo (n,))``: the
+    Returns ``(point, rows (k,), at_hi (n,), at_lo (n,), moved)``: the
     :class:`~prioqp_jax.qp.pivot.FacePoint` and the face a primal-dual active-set step
     takes from it (:func:`next_face`).
 
@@ -400,12 +400,16 @@ def _warm_face(sq: ScaledQP, w0, mh0, ml0, cfg: Settings, slots: int):
     w2 = w - scatter(solve(gather(sq.d - sq.C @ pt.zt)))
     pt2 = box_point(sq.C, sq.d, sq.qt, sq.lo, sq.hi, sq.is_eq, w2, fix_hi, fix_lo)
     pt = jax.tree_util.tree_map(lambda x, y: jnp.where(pt2.err < pt.err, x, y), pt2, pt)
-    return (pt, *next_face(sq, pt, a, cfg))
+    return (pt, *next_face(sq, pt, a, fix_hi, fix_lo, cfg))
 
 
-def next_face(sq: ScaledQP, pt, rows, cfg: Settings):
+def next_face(sq: ScaledQP, pt, rows, fix_hi, fix_lo, cfg: Settings):
     """The face one primal-dual active-set step takes from the point ``pt`` of the face
-    ``rows`` (``(k,)`` bool, with its fixed variables): ``(rows, at_hi, at_lo)``.
+    ``rows`` (``(k,)`` bool) with the variables ``fix_hi``, ``fix_lo`` (``(n,)`` bool) at
+    their bounds: ``(rows, at_hi, at_lo, moved)``, ``moved`` whether it differs from that
+    face. A face without inequality rows or bounds (a cold start, such as
+    :func:`prioqp_jax.qp.cold_start`'s) does not move: the fast path's pivots from it are
+    the cold solve, bit for bit.
 
     A face row stays while its multiplier is positive, a row off the face enters where the
     point violates it; a variable is at its upper bound where the unconstrained minimizer
@@ -418,13 +422,17 @@ def next_face(sq: ScaledQP, pt, rows, cfg: Settings):
     without a pivot; the others go on to the fast path.
     """
     s = sq.d - sq.C @ pt.zt
-    rows = sq.is_eq | (rows & (pt.w > 0)) | (~rows & (s < 0))
-    if not cfg.box:
-        none = jnp.zeros_like(sq.qt, bool)
-        return rows, none, none
-    zhat = -(sq.qt + sq.C.T @ pt.w)
-    at_hi = zhat > sq.hi
-    return rows, at_hi, (zhat < sq.lo) & ~at_hi
+    rows2 = sq.is_eq | (rows & (pt.w > 0)) | (~rows & (s < 0))
+    if cfg.box:
+        zhat = -(sq.qt + sq.C.T @ pt.w)
+        at_hi = zhat > sq.hi
+        at_lo = (zhat < sq.lo) & ~at_hi
+    else:
+        at_hi = at_lo = jnp.zeros_like(sq.qt, bool)
+    started = jnp.any(rows & ~sq.is_eq) | jnp.any(fix_hi) | jnp.any(fix_lo)
+    moved = started & (jnp.any(rows2 != rows) | jnp.any(at_hi != fix_hi)
+                       | jnp.any(at_lo != fix_lo))
+    return rows2, at_hi, at_lo, moved
 
 
 @partial(jax.jit, static_argnames=("cfg",))
@@ -478,21 +486,14 @@ def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings,
         return lambda ops: jax.vmap(partial(_warm_face, cfg=cfg, slots=slots))(*ops)
 
     ops = (sq, w0, mh0, ml0)
-    rows = sq.is_eq | (w0 > 0)
     if len(sizes) == 1:
-        pt, rows2, hi2, lo2 = at(sizes[0])(ops)
+        pt, rows2, hi2, lo2, moved = at(sizes[0])(ops)
     else:
-        largest = jnp.max(jnp.sum(rows, axis=1))
-        pt, rows2, hi2, lo2 = lax.switch(jnp.searchsorted(jnp.asarray(sizes), largest),
-                                         [at(s) for s in sizes], ops)
+        largest = jnp.max(jnp.sum(sq.is_eq | (w0 > 0), axis=1))
+        pt, rows2, hi2, lo2, moved = lax.switch(jnp.searchsorted(jnp.asarray(sizes), largest),
+                                                [at(s) for s in sizes], ops)
     result = jax.vmap(partial(_warm_result, cfg=cfg))(data, insp, sq, pt, prev.iterations,
                                                       prev if kept is None else kept)
-    # (from a warm start without a face, such as cold_start's, the fast path's pivots are
-    # the cold solve, and its point is the cold solve's bit for bit)
-    started = (jnp.any((w0 > 0) & ~sq.is_eq, axis=1) | jnp.any(mh0 > 0, axis=1)
-               | jnp.any(ml0 > 0, axis=1))
-    moved = started & (jnp.any(rows2 != rows, axis=1) | jnp.any(hi2 != (mh0 > 0), axis=1)
-                       | jnp.any(lo2 != (ml0 > 0), axis=1))
     dtype = prev.y.dtype
     # (the driver reads a warm start's face from the signs of its multipliers only)
     marker = prev._replace(y=rows2.astype(dtype), y_lb=lo2.astype(dtype),
