@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from prioqp_jax.cli import build_parser, cpu_device_flags, main
+from prioqp_jax.cli import build_parser, compilation_cache_dir, cpu_device_flags, main
 
 
 def run_cli(*args):
@@ -418,3 +418,55 @@ def test_montecarlo_gets_one_cpu_device_per_core():
     assert cpu_device_flags(argv, {}, 1) is None
     assert cpu_device_flags(["hexagon", "--out", "x"], {}, 2) is None
     assert cpu_device_flags([], {}, 2) is None
+
+
+def test_the_console_script_keeps_compiled_programs_in_a_user_cache(tmp_path):
+    """The console script's compilation cache: under XDG_CACHE_HOME (created), never where
+    JAX's own settings say otherwise, and off where the folder cannot be made."""
+    got = compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path / "c")})
+    assert got == str(tmp_path / "c" / "prioqp_jax" / "jax-compilation")
+    assert Path(got).is_dir()
+    assert compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path),
+                                  "JAX_COMPILATION_CACHE_DIR": "/elsewhere"}) is None
+    for off in ("false", "0", "False"):
+        assert compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path / off),
+                                      "JAX_ENABLE_COMPILATION_CACHE": off}) is None
+        assert not (tmp_path / off).exists()
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    assert compilation_cache_dir({"XDG_CACHE_HOME": str(blocker)}) is None
+
+
+def test_the_console_script_fills_its_cache_and_a_later_run_reads_it(tmp_path):
+    """End to end in fresh processes: the console script's compiled program lands in the
+    user cache folder, and a second process loads it from there instead of compiling."""
+    import os
+
+    code = ("import jax, prioqp_jax.cli as cli\n"
+            "def main():\n"
+            "    print(float(jax.jit(lambda x: x * 2.0 + 1.0)(3.0)))\n"
+            "    return 0\n"
+            "cli.main = main\n"
+            "cli.console_main()\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COMPILATION_CACHE")}
+    env.update(XDG_CACHE_HOME=str(tmp_path), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_LOG_COMPILES="1")  # (logs each persistent-cache hit)
+    folder = tmp_path / "prioqp_jax" / "jax-compilation"
+
+    def run():
+        res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                             text=True, timeout=300)
+        assert res.returncode == 0 and res.stdout.strip() == "7.0", res.stderr
+        hit = "Persistent compilation cache hit for 'jit__lambda'" in res.stderr
+        return {p.name: p.stat().st_mtime_ns for p in folder.iterdir()}, hit
+
+    first, hit = run()
+    assert first and not hit, "nothing was written to the cache folder"
+    second, hit = run()
+    assert hit and second == first  # (read, not compiled and written again)
+    env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
+    env["XDG_CACHE_HOME"] = str(tmp_path / "off")
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert not (tmp_path / "off").exists()

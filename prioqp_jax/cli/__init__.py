@@ -57,6 +57,31 @@ def main(argv=None) -> int:
         return 130
 
 
+def compilation_cache_dir(environ) -> str | None:
+    """The folder in which the console script keeps its compiled programs (JAX's
+    persistent compilation cache), or None to leave the environment as it is.
+
+    Every command compiles its programs when it starts (``prioqp montecarlo``'s rollout:
+    ~20 s of XLA compilation); a later run of the same command at the same sizes loads them
+    instead (``montecarlo --teams 500``: compiled in 26.8 s, then 5.4 s from the cache).
+    The folder is ``$XDG_CACHE_HOME/prioqp_jax/jax-compilation`` (``~/.cache`` without
+    ``XDG_CACHE_HOME``), a few MB per command and size; JAX's own settings win:
+    ``JAX_COMPILATION_CACHE_DIR`` names another folder, ``JAX_ENABLE_COMPILATION_CACHE=false``
+    turns the cache off. A folder that cannot be created leaves the cache off.
+    """
+    if "JAX_COMPILATION_CACHE_DIR" in environ or \
+            environ.get("JAX_ENABLE_COMPILATION_CACHE", "").strip().lower() in (
+                "0", "false", "no", "off"):
+        return None
+    base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    folder = os.path.join(base, "prioqp_jax", "jax-compilation")
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError:
+        return None
+    return folder if os.access(folder, os.W_OK) else None
+
+
 def cpu_device_flags(argv, environ, cores: int) -> str | None:
     """The ``XLA_FLAGS`` under which the console script runs ``argv``, or None to leave
     the environment as it is.
@@ -86,6 +111,14 @@ def console_main() -> None:
     flags = cpu_device_flags(sys.argv[1:], os.environ, available_cores())
     if flags is not None:
         os.environ["XLA_FLAGS"] = flags
+    cache = compilation_cache_dir(os.environ)
+    if cache is not None:
+        # (JAX has read its environment on import, so the folder is set through its API;
+        # the console script owns its process: importing prioqp_jax or calling main()
+        # leaves JAX's settings as they were)
+        from jax.experimental.compilation_cache import compilation_cache
+
+        compilation_cache.set_cache_dir(cache)
     try:
         code = main()
     except KeyboardInterrupt:  # before main's own handler was reached (e.g. imports)
