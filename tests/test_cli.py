@@ -428,7 +428,7 @@ def test_the_console_script_keeps_compiled_programs_in_a_user_cache(tmp_path):
     assert Path(got).is_dir()
     assert compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path),
                                   "JAX_COMPILATION_CACHE_DIR": "/elsewhere"}) is None
-    for off in ("false", "0", "False"):
+    for off in ("false", "0", "False", "n", "OFF"):
         assert compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path / off),
                                       "JAX_ENABLE_COMPILATION_CACHE": off}) is None
         assert not (tmp_path / off).exists()

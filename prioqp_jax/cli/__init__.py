@@ -59,19 +59,21 @@ def main(argv=None) -> int:
 
 def compilation_cache_dir(environ) -> str | None:
     """The folder in which the console script keeps its compiled programs (JAX's
-    persistent compilation cache), or None to leave the environment as it is.
+    persistent compilation cache), created if missing, or None to leave JAX's setting as
+    it is.
 
     Every command compiles its programs when it starts (``prioqp montecarlo``'s rollout:
-    ~20 s of XLA compilation); a later run of the same command at the same sizes loads them
-    instead (``montecarlo --teams 500``: compiled in 26.8 s, then 5.4 s from the cache).
-    The folder is ``$XDG_CACHE_HOME/prioqp_jax/jax-compilation`` (``~/.cache`` without
-    ``XDG_CACHE_HOME``), a few MB per command and size; JAX's own settings win:
-    ``JAX_COMPILATION_CACHE_DIR`` names another folder, ``JAX_ENABLE_COMPILATION_CACHE=false``
-    turns the cache off. A folder that cannot be created leaves the cache off.
+    20-40 s of XLA compilation on 2 cores); a later run of the same command at the same
+    sizes loads them instead (``montecarlo --teams 500``: compiled in 26.8 s, then loaded in
+    5.4 s). The folder is ``$XDG_CACHE_HOME/prioqp_jax/jax-compilation`` (``~/.cache``
+    without ``XDG_CACHE_HOME``), a few MB per command and size. JAX's own settings win:
+    ``JAX_COMPILATION_CACHE_DIR`` names another folder, ``JAX_ENABLE_COMPILATION_CACHE``
+    false (as JAX reads it: 0, f, false, n, no, off) turns the cache off. A folder that
+    cannot be created or written leaves the cache off.
     """
     if "JAX_COMPILATION_CACHE_DIR" in environ or \
             environ.get("JAX_ENABLE_COMPILATION_CACHE", "").strip().lower() in (
-                "0", "false", "no", "off"):
+                "0", "f", "false", "n", "no", "off"):
         return None
     base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     folder = os.path.join(base, "prioqp_jax", "jax-compilation")
