@@ -1,6 +1,7 @@
 """The `prioqp` console script: help, one-line errors, and the hexagon command's files."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -440,8 +441,6 @@ def test_the_console_script_keeps_compiled_programs_in_a_user_cache(tmp_path):
 def test_the_console_script_fills_its_cache_and_a_later_run_reads_it(tmp_path):
     """End to end in fresh processes: the console script's compiled program lands in the
     user cache folder, and a second process loads it from there instead of compiling."""
-    import os
-
     code = ("import jax, prioqp_jax.cli as cli\n"
             "def main():\n"
             "    print(float(jax.jit(lambda x: x * 2.0 + 1.0)(3.0)))\n"
@@ -461,7 +460,8 @@ def test_the_console_script_fills_its_cache_and_a_later_run_reads_it(tmp_path):
         return {p.name: p.stat().st_mtime_ns for p in folder.iterdir()}, hit
 
     first, hit = run()
-    assert first and not hit, "nothing was written to the cache folder"
+    assert first, "nothing was written to the cache folder"
+    assert not hit, "the first run found a program in an empty cache folder"
     second, hit = run()
     assert hit and second == first  # (read, not compiled and written again)
     env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
