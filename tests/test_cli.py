@@ -424,18 +424,16 @@ def test_montecarlo_gets_one_cpu_device_per_core():
 def test_the_console_script_keeps_compiled_programs_in_a_user_cache(tmp_path):
     """The console script's compilation cache: under XDG_CACHE_HOME (created), never where
     JAX's own settings say otherwise, and off where the folder cannot be made."""
-    got = compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path / "c")})
+    got = compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path / "c")}, None, True)
     assert got == str(tmp_path / "c" / "prioqp_jax" / "jax-compilation")
     assert Path(got).is_dir()
-    assert compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path),
-                                  "JAX_COMPILATION_CACHE_DIR": "/elsewhere"}) is None
-    for off in ("false", "0", "False", "n", "OFF"):
-        assert compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path / off),
-                                      "JAX_ENABLE_COMPILATION_CACHE": off}) is None
-        assert not (tmp_path / off).exists()
+    assert compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path / "d")}, "/elsewhere",
+                                 True) is None
+    assert compilation_cache_dir({"XDG_CACHE_HOME": str(tmp_path / "e")}, None, False) is None
+    assert not (tmp_path / "d").exists() and not (tmp_path / "e").exists()
     blocker = tmp_path / "a-file"
     blocker.write_text("")
-    assert compilation_cache_dir({"XDG_CACHE_HOME": str(blocker)}) is None
+    assert compilation_cache_dir({"XDG_CACHE_HOME": str(blocker)}, None, True) is None
 
 
 def test_the_console_script_fills_its_cache_and_a_later_run_reads_it(tmp_path):
@@ -464,9 +462,10 @@ def test_the_console_script_fills_its_cache_and_a_later_run_reads_it(tmp_path):
     assert not hit, "the first run found a program in an empty cache folder"
     second, hit = run()
     assert hit and second == first  # (read, not compiled and written again)
-    env["JAX_ENABLE_COMPILATION_CACHE"] = "false"
-    env["XDG_CACHE_HOME"] = str(tmp_path / "off")
-    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                         text=True, timeout=300)
-    assert res.returncode == 0, res.stderr
-    assert not (tmp_path / "off").exists()
+    for off in ("false", "0", "OFF"):  # (JAX's spellings of off, read by JAX)
+        env["JAX_ENABLE_COMPILATION_CACHE"] = off
+        env["XDG_CACHE_HOME"] = str(tmp_path / off)
+        res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                             text=True, timeout=300)
+        assert res.returncode == 0, res.stderr
+        assert not (tmp_path / off).exists()

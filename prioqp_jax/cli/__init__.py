@@ -57,7 +57,7 @@ def main(argv=None) -> int:
         return 130
 
 
-def compilation_cache_dir(environ) -> str | None:
+def compilation_cache_dir(environ, configured: str | None, enabled: bool) -> str | None:
     """The folder in which the console script keeps its compiled programs (JAX's
     persistent compilation cache), created if missing, or None to leave JAX's setting as
     it is.
@@ -66,14 +66,13 @@ def compilation_cache_dir(environ) -> str | None:
     20-40 s of XLA compilation on 2 cores); a later run of the same command at the same
     sizes loads them instead (``montecarlo --teams 500``: compiled in 26.8 s, then loaded in
     5.4 s). The folder is ``$XDG_CACHE_HOME/prioqp_jax/jax-compilation`` (``~/.cache``
-    without ``XDG_CACHE_HOME``), a few MB per command and size. JAX's own settings win:
-    ``JAX_COMPILATION_CACHE_DIR`` names another folder, ``JAX_ENABLE_COMPILATION_CACHE``
-    false (as JAX reads it: 0, f, false, n, no, off) turns the cache off. A folder that
-    cannot be created or written leaves the cache off.
+    without ``XDG_CACHE_HOME``), a few MB per command and size. JAX's own settings win, as
+    JAX read them (``configured``: ``jax.config.jax_compilation_cache_dir``, from
+    ``JAX_COMPILATION_CACHE_DIR``; ``enabled``: ``jax.config.jax_enable_compilation_cache``,
+    off with ``JAX_ENABLE_COMPILATION_CACHE=false``). A folder that cannot be created or
+    written leaves the cache off.
     """
-    if "JAX_COMPILATION_CACHE_DIR" in environ or \
-            environ.get("JAX_ENABLE_COMPILATION_CACHE", "").strip().lower() in (
-                "0", "f", "false", "n", "no", "off"):
+    if configured is not None or not enabled:
         return None
     base = environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     folder = os.path.join(base, "prioqp_jax", "jax-compilation")
@@ -113,11 +112,14 @@ def console_main() -> None:
     flags = cpu_device_flags(sys.argv[1:], os.environ, available_cores())
     if flags is not None:
         os.environ["XLA_FLAGS"] = flags
-    cache = compilation_cache_dir(os.environ)
+    # (JAX has read its environment on import, so its settings are read and the folder is
+    # set through its API; the console script owns its process: importing prioqp_jax or
+    # calling main() leaves JAX's settings as they were)
+    import jax
+
+    cache = compilation_cache_dir(os.environ, jax.config.jax_compilation_cache_dir,
+                                  jax.config.jax_enable_compilation_cache)
     if cache is not None:
-        # (JAX has read its environment on import, so the folder is set through its API;
-        # the console script owns its process: importing prioqp_jax or calling main()
-        # leaves JAX's settings as they were)
         from jax.experimental.compilation_cache import compilation_cache
 
         compilation_cache.set_cache_dir(cache)
