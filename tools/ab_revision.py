@@ -18,6 +18,15 @@ largest difference of the final states. Writes ``ab_revision_montecarlo.json``.
 
     python tools/ab_revision.py --rev HEAD~1 --workload montecarlo --teams 300 --steps 3000 \
         --rounds 2
+
+``--workload hexagon`` times the closed-loop benchmark's rollout
+(``benchmarks/closed_loop.py``: the hexagon scenario with the learned networks, ``--batch``
+teams from perturbed starts, ``--steps`` steps of 10 ms, the teams split over every device),
+as each version builds and runs it; answers as for ``montecarlo``. Run it with one CPU
+device per core, as the benchmark does. Writes ``ab_revision_hexagon.json``.
+
+    XLA_FLAGS=--xla_force_host_platform_device_count=2 python tools/ab_revision.py \
+        --rev HEAD~1 --workload hexagon --batch 65536 --steps 20 --dtype float32 --rounds 10
 """
 
 from __future__ import annotations
@@ -97,11 +106,36 @@ def montecarlo_rollout(pkg, teams: int, steps: int, dt: float, dtype: str):
     return jax.jit(lambda sc: sim.simulate_batch(sc, config, in_axes=axes)), scen
 
 
-def ab_montecarlo(old, args) -> dict:
-    """Both versions' Monte-Carlo rollouts: answers, then alternating timed rounds."""
+def hexagon_rollout(pkg, batch: int, steps: int, dtype: str):
+    """The closed-loop benchmark's jitted rollout (``benchmarks/closed_loop.py``: ``batch``
+    hexagon teams from perturbed starts, the networks stored once, the teams split over
+    every device) as the package ``pkg`` builds and runs it, and its argument."""
+    hexagon = importlib.import_module(pkg.__name__ + ".paper.hexagon")
+    sim = importlib.import_module(pkg.__name__ + ".simulate")
+    dist = importlib.import_module(pkg.__name__ + ".distributed")
+    scenario, config = hexagon.hexagon_problem(hexagon.HexagonSettings(value_functions="learned"))
+    scenario = jax.tree_util.tree_map(
+        lambda a: a.astype(dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
+        scenario)
+    teams = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (batch,) + a.shape), scenario)
+    x0 = scenario.x0 + 0.3 * jax.random.normal(jax.random.PRNGKey(0),
+                                               (batch, scenario.x0.shape[0]), dtype)
+    teams, axes = sim.share_common_leaves(teams.replace(x0=x0))
+    cfg = sim.SimConfig(controller=config.controller, dt=0.01, num_steps=steps,
+                        record_every=steps)
+    mesh = dist.team_mesh()
+    return jax.jit(dist.sharded_simulator(cfg, mesh, axes)), dist.shard_teams(teams, mesh, axes)
+
+
+def ab_rollouts(old, args) -> dict:
+    """Both versions' rollouts of ``args.workload`` (``montecarlo`` or ``hexagon``):
+    answers, then alternating timed rounds."""
     fns = {}
     for k, pkg in (("rev", old), ("tree", prioqp_jax)):
-        f, scen = montecarlo_rollout(pkg, args.teams, args.steps, args.dt, args.dtype)
+        if args.workload == "hexagon":
+            f, scen = hexagon_rollout(pkg, args.batch, args.steps, args.dtype)
+        else:
+            f, scen = montecarlo_rollout(pkg, args.teams, args.steps, args.dt, args.dtype)
         fns[k] = (lambda f=f, scen=scen: f(scen))
     out = {k: jax.block_until_ready(f()) for k, f in fns.items()}  # (compiles)
     xT = {k: np.asarray(v.x[:, -1], np.float64) for k, v in out.items()}
@@ -111,9 +145,11 @@ def ab_montecarlo(old, args) -> dict:
     print("answers:", check)
     times = alternating_rounds(fns, args.rounds)
     ratio = np.array(times["tree"]) / np.array(times["rev"])
-    n = args.teams * args.steps
-    res = dict(rev=args.rev, workload="montecarlo", teams=args.teams, steps=args.steps,
-               dt=args.dt, dtype=args.dtype, rounds=args.rounds,
+    teams = args.batch if args.workload == "hexagon" else args.teams
+    n = teams * args.steps
+    res = dict(rev=args.rev, workload=args.workload, teams=teams, steps=args.steps,
+               dt=0.01 if args.workload == "hexagon" else args.dt, dtype=args.dtype,
+               rounds=args.rounds,
                devices=[str(d) for d in jax.devices()], load_avg=os.getloadavg(),
                answers=check, team_steps_per_s={k: n / min(v) for k, v in times.items()},
                tree_over_rev_time=dict(per_round=ratio.tolist(),
@@ -127,10 +163,12 @@ def ab_montecarlo(old, args) -> dict:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rev", default="HEAD", help="git revision to compare against")
-    ap.add_argument("--workload", choices=("qp", "montecarlo"), default="qp")
-    ap.add_argument("--batch", type=int, default=32768, help="qp: problems per batch")
+    ap.add_argument("--workload", choices=("qp", "montecarlo", "hexagon"), default="qp")
+    ap.add_argument("--batch", type=int, default=32768,
+                    help="qp: problems per batch; hexagon: teams")
     ap.add_argument("--teams", type=int, default=300, help="montecarlo: teams")
-    ap.add_argument("--steps", type=int, default=3000, help="montecarlo: steps")
+    ap.add_argument("--steps", type=int, default=3000,
+                    help="montecarlo, hexagon: steps")
     ap.add_argument("--dt", type=float, default=0.01, help="montecarlo: time step (s)")
     ap.add_argument("--rounds", type=int, default=15)
     ap.add_argument("--dtype", choices=("float64", "float32"), default="float64")
@@ -142,10 +180,10 @@ def main():
         out_dir = check_output_dir(args.out)
     except ValueError as err:
         raise SystemExit(str(err)) from None
-    if args.workload == "montecarlo":
+    if args.workload in ("montecarlo", "hexagon"):
         with tempfile.TemporaryDirectory() as tmp:
-            res = ab_montecarlo(import_revision(args.rev, tmp), args)
-        write_json(res, out_dir, "ab_revision_montecarlo.json")
+            res = ab_rollouts(import_revision(args.rev, tmp), args)
+        write_json(res, out_dir, f"ab_revision_{args.workload}.json")
         return
     with tempfile.TemporaryDirectory() as tmp:
         old = import_revision(args.rev, tmp)
