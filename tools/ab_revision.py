@@ -113,10 +113,9 @@ def hexagon_rollout(pkg, batch: int, steps: int, dtype: str):
     hexagon = importlib.import_module(pkg.__name__ + ".paper.hexagon")
     sim = importlib.import_module(pkg.__name__ + ".simulate")
     dist = importlib.import_module(pkg.__name__ + ".distributed")
+    build = importlib.import_module(pkg.__name__ + ".scenario.build")
     scenario, config = hexagon.hexagon_problem(hexagon.HexagonSettings(value_functions="learned"))
-    scenario = jax.tree_util.tree_map(
-        lambda a: a.astype(dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a,
-        scenario)
+    scenario = build.cast_floats(scenario, dtype)
     teams = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (batch,) + a.shape), scenario)
     x0 = scenario.x0 + 0.3 * jax.random.normal(jax.random.PRNGKey(0),
                                                (batch, scenario.x0.shape[0]), dtype)
