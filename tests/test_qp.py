@@ -16,7 +16,6 @@ from prioqp_jax.qp.problems import (
     dense_family,
     reference_solve,
 )
-from prioqp_jax.qp.driver import WARM_CHUNK_BYTES, WARM_CHUNK_MAX, warm_chunk
 from prioqp_jax.qp.scaling import bound_rows
 from prioqp_jax.qp.stages import LaneData, Stage, empty_result, face_slots, warm_stage
 
@@ -188,19 +187,6 @@ def test_loop_vmap_jit_agree():
         one = one_fn(*[x[k] for x in data])
         np.testing.assert_allclose(one.z, vm.z[k], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(one.z, jt.z[k], rtol=1e-12, atol=1e-12)
-
-
-def test_the_warm_stage_runs_in_chunks_that_fit_a_cache():
-    """The loop-free warm stage takes wider chunks than the fast path where a chunk's rows
-    fit in WARM_CHUNK_BYTES (the hexagon QP: 7 rows over 16 variables), never narrower than
-    the fast path's chunk (large faces keep it) and never wider than the batch."""
-    assert warm_chunk(64, 32768, 7, 16, jnp.float32) == WARM_CHUNK_MAX == 256
-    assert warm_chunk(64, 32768, 7, 16, jnp.float64) == 256
-    assert warm_chunk(64, 100, 7, 16, jnp.float32) == 100
-    assert warm_chunk(64, 32768, 80, 208, jnp.float32) == 64
-    k, n = 40, 16  # 2,560 bytes a float32 lane: ~102 lanes fill the budget
-    assert warm_chunk(64, 32768, k, n, jnp.float32) == WARM_CHUNK_BYTES // (4 * k * n)
-    assert warm_chunk(8, 32768, 0, 16, jnp.float32) == 256  # (no rows: bounds only)
 
 
 @pytest.mark.slow

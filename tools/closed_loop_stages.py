@@ -40,12 +40,7 @@ from prioqp_jax.paper.montecarlo import (  # noqa: E402
 )
 from prioqp_jax.qp import QPStatus, solve_qp_batch, solve_settings  # noqa: E402
 from prioqp_jax.qp.batching import chunked  # noqa: E402
-from prioqp_jax.qp.driver import (  # noqa: E402
-    QR_CHUNK,
-    SAFEGUARD_CHUNK,
-    WARM_FACE_STEPS,
-    warm_chunk,
-)
+from prioqp_jax.qp.driver import QR_CHUNK, SAFEGUARD_CHUNK, WARM_FACE_STEPS  # noqa: E402
 from prioqp_jax.qp.stages import (  # noqa: E402
     LaneData,
     Stage,
@@ -145,10 +140,10 @@ def main():
 
     def run_warm(lanes, face, kept):
         """The warm stage from ``face`` on ``lanes``, keeping ``kept`` where it fails, in the
-        driver's warm chunks (the stage takes a chunk itself: it sizes the chunk's face
+        driver's chunks (the stage takes a chunk itself: it sizes the chunk's face
         systems): its :class:`WarmOutcome` and the seconds."""
         f = jax.jit(lambda *a: chunked(
-            lambda d, c, p, k: warm_stage(d, c, p, cfg=cfg, kept=k), a, warm_width))
+            lambda d, c, p, k: warm_stage(d, c, p, cfg=cfg, kept=k), a, chunk))
         sub = jax.tree_util.tree_map(lambda a: a[lanes], (data, center, face, kept))
         return f(*sub), best_time(f, *sub, rounds=args.rounds)
 
@@ -157,7 +152,6 @@ def main():
 
     every = np.arange(B)
     chunk = min(settings.chunk, B)
-    warm_width = warm_chunk(chunk, B, m, n, qp.q.dtype)
     rows = []
     t_whole = best_time(whole, qp, init, rounds=args.rounds)
 
@@ -165,7 +159,7 @@ def main():
         done = int(np.sum(np.asarray(out.stage) == Stage.DONE))
         rows.append(dict(stage=name, lanes=int(len(lanes)), finished=done, chunk=width,
                          seconds=seconds, share=seconds / t_whole))
-        print(f"{name:>20}: {len(lanes):6d} lanes, {done:6d} finished, chunks of {width:3d}: "
+        print(f"{name:>20}: {len(lanes):6d} lanes, {done:6d} finished, chunks of {width:2d}: "
               f"{seconds * 1e3:7.2f} ms, {100 * seconds / t_whole:5.1f} % of the whole solve")
 
     # the driver's warm attempts: each face, then its active-set steps on the lanes it did
@@ -180,8 +174,7 @@ def main():
             if not todo.size:
                 continue
             out, s = run_warm(todo, face, lanes)
-            record(name if step == 0 else f"{name}, step {step}", todo, out.result, s,
-                   min(warm_width, len(todo)))
+            record(name if step == 0 else f"{name}, step {step}", todo, out.result, s, chunk)
             lanes = scatter(lanes, todo, out.result)
             face = scatter(face, todo, out.next_face)
             moved[todo] = np.asarray(out.moved)

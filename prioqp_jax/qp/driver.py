@@ -78,20 +78,6 @@ SAFEGUARD_CHUNK = 4
 #: Primal-dual active-set steps tried from each warm face on the problems it does not
 #: finish (:func:`prioqp_jax.qp.stages.next_face`), each on those problems only.
 WARM_FACE_STEPS = 2
-#: The warm stage has no loop, so a chunk of it wider than the fast path's spreads each of
-#: its kernels' fixed costs over more lanes, as long as the chunk's rows stay in a core's
-#: L2 cache: its width is the lanes whose rows (``k x n`` values each) fit in
-#: ``WARM_CHUNK_BYTES``, at most ``WARM_CHUNK_MAX`` and at least the fast path's ``chunk``
-#: (:func:`warm_chunk`). The hexagon closed loop (16 variables, 7 rows) warm-starts at 256.
-WARM_CHUNK_BYTES = 256 * 1024
-WARM_CHUNK_MAX = 256
-
-
-def warm_chunk(chunk: int, B: int, k: int, n: int, dtype) -> int:
-    """Lanes per chunk of the warm stage for ``B`` problems of ``k`` rows over ``n``
-    variables in ``dtype`` whose fast path runs in chunks of ``chunk`` (at most ``B``)."""
-    lane_bytes = max(k * n, 1) * jnp.dtype(dtype).itemsize
-    return min(B, max(chunk, min(WARM_CHUNK_MAX, WARM_CHUNK_BYTES // lane_bytes)))
 
 
 class SolveSettings(NamedTuple):
@@ -130,7 +116,6 @@ def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
     bound_rows = cfg.bound_rows
     k = p + m + (2 * n if bound_rows else 0)
     chunk = min(s.chunk, B)
-    warm_width = warm_chunk(chunk, B, k, n, dtype)
     lanes = jax.vmap(lambda st: empty_result(n, k, dtype, st))(
         jnp.full((B,), Stage.FAST, jnp.int32))
     center = jnp.zeros((B, n), dtype)
@@ -155,7 +140,7 @@ def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
             # (a lane a face does not finish keeps what it had)
             return for_lanes(lambda a: warm_stage(*a[:3], cfg=cfg, kept=a[3]),
                              (data, center, face, lanes), WarmOutcome(lanes, face, moved), todo,
-                             warm_width)
+                             chunk)
 
         # (one loop over the faces, newest first: the warm stage is compiled once)
         candidates = jax.tree_util.tree_map(lambda *c: jnp.stack(c), *map(start, init))
