@@ -56,6 +56,8 @@ from prioqp_jax.qp.problems import controller_family, reference_solve, relative_
 
 _REPO = Path(__file__).resolve().parents[1]
 _ALIAS = "prioqp_jax_rev"
+#: The closed-loop benchmark's time step (``benchmarks/closed_loop.py``'s ``DT``), s.
+HEXAGON_DT = 0.01
 
 
 def import_revision(rev: str, into: str):
@@ -106,7 +108,7 @@ def montecarlo_rollout(pkg, teams: int, steps: int, dt: float, dtype: str):
     return jax.jit(lambda sc: sim.simulate_batch(sc, config, in_axes=axes)), scen
 
 
-def hexagon_rollout(pkg, batch: int, steps: int, dtype: str):
+def hexagon_rollout(pkg, batch: int, steps: int, dt: float, dtype: str):
     """The closed-loop benchmark's jitted rollout (``benchmarks/closed_loop.py``: ``batch``
     hexagon teams from perturbed starts, the networks stored once, the teams split over
     every device) as the package ``pkg`` builds and runs it, and its argument."""
@@ -120,7 +122,7 @@ def hexagon_rollout(pkg, batch: int, steps: int, dtype: str):
     x0 = scenario.x0 + 0.3 * jax.random.normal(jax.random.PRNGKey(0),
                                                (batch, scenario.x0.shape[0]), dtype)
     teams, axes = sim.share_common_leaves(teams.replace(x0=x0))
-    cfg = sim.SimConfig(controller=config.controller, dt=0.01, num_steps=steps,
+    cfg = sim.SimConfig(controller=config.controller, dt=dt, num_steps=steps,
                         record_every=steps)
     mesh = dist.team_mesh()
     return jax.jit(dist.sharded_simulator(cfg, mesh, axes)), dist.shard_teams(teams, mesh, axes)
@@ -129,12 +131,13 @@ def hexagon_rollout(pkg, batch: int, steps: int, dtype: str):
 def ab_rollouts(old, args) -> dict:
     """Both versions' rollouts of ``args.workload`` (``montecarlo`` or ``hexagon``):
     answers, then alternating timed rounds."""
+    if args.workload == "hexagon":
+        teams, dt, build = args.batch, HEXAGON_DT, hexagon_rollout
+    else:
+        teams, dt, build = args.teams, args.dt, montecarlo_rollout
     fns = {}
     for k, pkg in (("rev", old), ("tree", prioqp_jax)):
-        if args.workload == "hexagon":
-            f, scen = hexagon_rollout(pkg, args.batch, args.steps, args.dtype)
-        else:
-            f, scen = montecarlo_rollout(pkg, args.teams, args.steps, args.dt, args.dtype)
+        f, scen = build(pkg, teams, args.steps, dt, args.dtype)
         fns[k] = (lambda f=f, scen=scen: f(scen))
     out = {k: jax.block_until_ready(f()) for k, f in fns.items()}  # (compiles)
     xT = {k: np.asarray(v.x[:, -1], np.float64) for k, v in out.items()}
@@ -144,11 +147,9 @@ def ab_rollouts(old, args) -> dict:
     print("answers:", check)
     times = alternating_rounds(fns, args.rounds)
     ratio = np.array(times["tree"]) / np.array(times["rev"])
-    teams = args.batch if args.workload == "hexagon" else args.teams
     n = teams * args.steps
-    res = dict(rev=args.rev, workload=args.workload, teams=teams, steps=args.steps,
-               dt=0.01 if args.workload == "hexagon" else args.dt, dtype=args.dtype,
-               rounds=args.rounds,
+    res = dict(rev=args.rev, workload=args.workload, teams=teams, steps=args.steps, dt=dt,
+               dtype=args.dtype, rounds=args.rounds,
                devices=[str(d) for d in jax.devices()], load_avg=os.getloadavg(),
                answers=check, team_steps_per_s={k: n / min(v) for k, v in times.items()},
                tree_over_rev_time=dict(per_round=ratio.tolist(),
