@@ -99,6 +99,7 @@ def test_bad_arguments():
         learned_formation_task(params=load_pretrained("go-to-goal"))
 
 
+@pytest.mark.slow
 def test_hexagon_phase_outcomes_with_learned_tasks():
     # Must show: the paper's three phases on the shipped learned value functions (dt = 5 ms
     # instead of the reference 1 ms to keep the test short; same outcomes).

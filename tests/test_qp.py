@@ -53,7 +53,8 @@ def test_controller_family_small_vs_daqp(N, M, speed, tol, flag, rfail):
     _check_against_reference(batch, sol, tol=tol, max_flagged=flag, max_ref_failed=rfail)
 
 
-# (the dense Hessian in the full suite; test_qp_pivot checks one against vmap and quadprog)
+# (the dense Hessian in the full suite; in the edit loop dense Hessians are solved by
+# test_max_iter_gives_status_and_best_iterate, with an equality row by test_qp_diff's VJP)
 @pytest.mark.parametrize("diagonal", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_dense_vs_quadprog(diagonal):
     rng = np.random.default_rng(1 + diagonal)
@@ -209,7 +210,8 @@ def test_warm_start_is_exact_and_cheaper():
     assert np.asarray(same.iterations).max() <= 1
 
 
-@pytest.mark.parametrize("bounds", [False, True])
+# (rows only in the full suite; the closed loop's bounded problems in the edit loop)
+@pytest.mark.parametrize("bounds", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_a_chunks_warm_faces_are_solved_at_its_largest_face_size(bounds):
     """The warm stage gathers a chunk's faces into the smallest of ``face_slots(k)`` that
     holds its largest face. With 38 rows (sizes 16, 32, 38), a chunk of faces of at most 16
@@ -269,6 +271,7 @@ def test_a_chunks_warm_faces_are_solved_at_its_largest_face_size(bounds):
     np.testing.assert_allclose(force16[same], force38[same], rtol=1e-10, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_older_warm_starts_are_tried_in_turn():
     """``init=(newest, older)``: a problem whose newest face is wrong but whose older one is
     right (a closed loop alternating between two faces) is solved on the older face without
@@ -406,6 +409,8 @@ def test_montecarlo_degenerate_vertices_vs_daqp():
     assert r["agree"] == B, r
 
 
+# (the full suite; test_montecarlo_degenerate_vertices_vs_daqp in the edit loop)
+@pytest.mark.slow
 def test_montecarlo_dependent_faces_vs_daqp():
     """6 QPs from the Monte-Carlo at dt 0.01 (team 164 of 300 at seed 0, steps 1824-1838)
     that used to come back INACCURATE with a KKT residual of 0.2: their optimal face has

@@ -81,6 +81,8 @@ def test_vjp_matches_finite_differences(dense, p):
         np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-6, err_msg=f"d loss / d {name}")
 
 
+# (the full suite; in the edit loop test_qp_honest differentiates a vmapped solve)
+@pytest.mark.slow
 def test_grad_of_controller_like_problem_under_vmap():
     # gradient of the first input of u wrt h (the task right-hand sides), batched
     from prioqp_jax.qp.problems import controller_family

@@ -162,6 +162,7 @@ def test_float32_family_within_1em4():
     assert r["agree"] + r["certified"] >= 0.995 * r["n"], r
 
 
+@pytest.mark.slow
 def test_float32_full_l_range_within_1em4():
     # the controller family, l down to 1e-6: faces with nearly dependent priority rows are
     # re-solved by QR in float32 (the Gram-based point was off by up to 4e-3: 98.6 % within
@@ -177,6 +178,7 @@ def test_float32_full_l_range_within_1em4():
     assert r["max_err"] <= 1e-3, r
 
 
+@pytest.mark.slow
 def test_float32_misses_are_within_the_problems_float32_sensitivity():
     # The few float32 errors above 1e-4 must be no larger than what the point's own backward
     # error allows: the exact solution's change under a data perturbation at float32's unit

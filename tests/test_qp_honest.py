@@ -409,6 +409,8 @@ def test_a_variable_with_small_terms_must_be_stationary_to_be_solved():
             assert small == 1e-12 or int(sol.status) == QPStatus.SOLVED, (scale, small, sol)
 
 
+# (the full suite; test_an_objective_unbounded_below_is_dual_infeasible in the edit loop)
+@pytest.mark.slow
 def test_a_random_unbounded_family_is_dual_infeasible():
     """The converse of the test above: objectives that are unbounded below (rank-deficient
     dense or singular diagonal ``P``, ``q'd < 0`` along a null direction ``d``, rows that
