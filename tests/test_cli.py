@@ -436,6 +436,7 @@ def test_the_console_script_keeps_compiled_programs_in_a_user_cache(tmp_path):
     assert compilation_cache_dir({"XDG_CACHE_HOME": str(blocker)}, None, True) is None
 
 
+# (the full suite; the cache folder's rules in the edit loop: the test above)
 @pytest.mark.slow
 def test_the_console_script_fills_its_cache_and_a_later_run_reads_it(tmp_path):
     """End to end in fresh processes: the console script's compiled program lands in the

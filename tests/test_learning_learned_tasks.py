@@ -99,6 +99,8 @@ def test_bad_arguments():
         learned_formation_task(params=load_pretrained("go-to-goal"))
 
 
+# (the paper's experiment, in the full suite like its analytic twin in test_paper_hexagon;
+# the learned tasks themselves in the edit loop: the tests above)
 @pytest.mark.slow
 def test_hexagon_phase_outcomes_with_learned_tasks():
     # Must show: the paper's three phases on the shipped learned value functions (dt = 5 ms

@@ -271,6 +271,8 @@ def test_a_chunks_warm_faces_are_solved_at_its_largest_face_size(bounds):
     np.testing.assert_allclose(force16[same], force38[same], rtol=1e-10, atol=1e-9)
 
 
+# (the full suite; the newest warm face and its steps in the edit loop:
+# test_warm_faces_take_active_set_steps_to_a_nearby_face)
 @pytest.mark.slow
 def test_older_warm_starts_are_tried_in_turn():
     """``init=(newest, older)``: a problem whose newest face is wrong but whose older one is

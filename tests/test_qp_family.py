@@ -162,6 +162,7 @@ def test_float32_family_within_1em4():
     assert r["agree"] + r["certified"] >= 0.995 * r["n"], r
 
 
+# (this and the next: the full suite; float32 in the edit loop: the test above)
 @pytest.mark.slow
 def test_float32_full_l_range_within_1em4():
     # the controller family, l down to 1e-6: faces with nearly dependent priority rows are

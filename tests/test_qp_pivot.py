@@ -82,6 +82,7 @@ def test_warm_start_from_the_optimal_face_needs_no_rule_pivot():
         np.testing.assert_allclose(warm.w, cold.w, atol=1e-10)
 
 
+# (the full suite; a tiny budget's hand-over in the edit loop: the test below)
 @pytest.mark.slow
 def test_pivot_cap_hands_over_to_the_safeguarded_path():
     rng = np.random.default_rng(2)
@@ -117,6 +118,7 @@ def test_vmap_gathers_fallback_lanes_and_matches_single_solves():
         np.testing.assert_allclose(vm.z[k], one.z, rtol=1e-9, atol=1e-9)
 
 
+# (the full suite; dense Hessians in the edit loop: see test_qp.test_dense_vs_quadprog)
 @pytest.mark.slow
 def test_solve_qp_batch_dense_hessian_and_equalities_match_vmap():
     rng = np.random.default_rng(4)

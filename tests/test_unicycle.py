@@ -38,6 +38,8 @@ def test_virtual_point_velocity_is_the_unicycle_kinematics():
     assert dyn.input_matrix(x).shape == (3 * N, 2 * N) and dyn.driftless
 
 
+# (the full suite; the unicycle controller in the edit loop:
+# test_single_unicycle_reaches_its_goal_within_bounds)
 @pytest.mark.slow
 def test_unicycle_qp_is_the_single_integrator_qp_rotated():
     # u = [v, ell w]: p_i' = R(theta_i) u_i, so (no speed box) the points move exactly as the

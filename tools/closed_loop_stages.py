@@ -171,6 +171,10 @@ def main():
         """:func:`thunk_count` of ``fn(*a)`` with ``--thunks``, else None."""
         return thunk_count(fn, *a) if args.thunks else None
 
+    def measured(f, sub):
+        """``f(*sub)``, its best seconds and its thunks (None without ``--thunks``)."""
+        return f(*sub), best_time(f, *sub, rounds=args.rounds), thunks(f, *sub)
+
     def run(fn, lanes, prev, width):
         """``fn`` from ``prev`` on ``lanes`` (indices), in chunks of ``width`` as the driver
         runs it (``lax.map`` over the chunks, one call): the results, the seconds and the
@@ -178,7 +182,7 @@ def main():
         one = jax.vmap(lambda d, c, p: fn(d, c, p, cfg=cfg))
         f = jax.jit(lambda *a: chunked(one, a, width))
         sub = jax.tree_util.tree_map(lambda a: a[lanes], (data, center, prev))
-        return f(*sub), best_time(f, *sub, rounds=args.rounds), thunks(f, *sub)
+        return measured(f, sub)
 
     def run_warm(lanes, face, kept):
         """The warm stage from ``face`` on ``lanes``, keeping ``kept`` where it fails, in the
@@ -187,7 +191,7 @@ def main():
         f = jax.jit(lambda *a: chunked(
             lambda d, c, p, k: warm_stage(d, c, p, cfg=cfg, kept=k), a, chunk))
         sub = jax.tree_util.tree_map(lambda a: a[lanes], (data, center, face, kept))
-        return f(*sub), best_time(f, *sub, rounds=args.rounds), thunks(f, *sub)
+        return measured(f, sub)
 
     def scatter(lanes, idx, out):
         return jax.tree_util.tree_map(lambda a, b: a.at[idx].set(b), lanes, out)
