@@ -53,6 +53,7 @@ from prioqp_jax.qp.stages import (  # noqa: E402
     LaneData,
     Stage,
     empty_result,
+    face_of,
     fast_stage,
     qr_stage,
     safeguard_stage,
@@ -217,7 +218,7 @@ def main():
     lanes = start(init[0])
     moved = np.zeros(B, bool)
     for i, name in enumerate(("newest face", "older face")):
-        face = start(init[i])
+        face = face_of(start(init[i]))
         for step in range(1 + WARM_FACE_STEPS):
             unfinished = np.asarray(lanes.stage) != Stage.DONE
             todo = every if i == step == 0 else every[unfinished & ((step == 0) | moved)]

@@ -57,6 +57,7 @@ from prioqp_jax.qp.stages import (
     Stage,
     WarmOutcome,
     empty_result,
+    face_of,
     fast_stage,
     join_rows,
     qr_stage,
@@ -142,11 +143,13 @@ def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
                              (data, center, face, lanes), WarmOutcome(lanes, face, moved), todo,
                              chunk)
 
-        # (one loop over the faces, newest first: the warm stage is compiled once)
-        candidates = jax.tree_util.tree_map(lambda *c: jnp.stack(c), *map(start, init))
-        newest = jax.tree_util.tree_map(lambda a: a[0], candidates)
+        # (one loop over the faces, newest first: the warm stage is compiled once; a face
+        # is the multipliers only, so the attempts gather and write no other field)
+        starts = [start(c) for c in init]
+        candidates = jax.tree_util.tree_map(lambda *c: jnp.stack(c), *map(face_of, starts))
         lanes = jax.lax.fori_loop(0, len(init) * (1 + WARM_FACE_STEPS), attempt,
-                                  WarmOutcome(newest, newest, jnp.zeros((B,), bool))).result
+                                  WarmOutcome(starts[0], face_of(starts[0]),
+                                              jnp.zeros((B,), bool))).result
 
     def stage(lanes, center, fn, code, size):
         """``fn`` on the problems at stage ``code``, in chunks of ``size``."""

@@ -179,6 +179,21 @@ class LaneResult(NamedTuple):
     stage: jax.Array
 
 
+class Face(NamedTuple):
+    """A warm face as the warm stage reads it: the signs of a result's multipliers, ``y``
+    ``(k,)`` (positive: the row is on the face), ``y_lb``, ``y_ub`` ``(n,)`` (positive: the
+    variable is at that bound); the other fields of a :class:`LaneResult` are not read."""
+
+    y: jax.Array
+    y_lb: jax.Array
+    y_ub: jax.Array
+
+
+def face_of(result: LaneResult) -> Face:
+    """The :class:`Face` of ``result`` (its multipliers)."""
+    return Face(result.y, result.y_lb, result.y_ub)
+
+
 def empty_result(n: int, k: int, dtype, stage) -> LaneResult:
     """A zero :class:`LaneResult` at ``stage``."""
     zn = jnp.zeros((n,), dtype)
@@ -226,8 +241,9 @@ def _prepare(data: LaneData, center, cfg: Settings):
     return insp, scaled_problem(data, insp, center, cfg)
 
 
-def _to_scaled(sq: ScaledQP, r: LaneResult):
-    """Scaled ``(w (k,), mu_hi (n,), mu_lo (n,))`` of a result (finite, signs enforced)."""
+def _to_scaled(sq: ScaledQP, r: Face | LaneResult):
+    """Scaled ``(w (k,), mu_hi (n,), mu_lo (n,))`` of a result's or a face's multipliers
+    (finite, signs enforced)."""
     w = r.y * sq.row_scale / sq.sigma
     w = jnp.where(jnp.isfinite(w), w, 0.0)
     w = jnp.where(sq.is_eq, w, jnp.maximum(w, 0.0))
@@ -339,7 +355,7 @@ def face_slots(k: int) -> tuple[int, ...]:
 
 
 @partial(jax.jit, static_argnames=("cfg",))
-def _warm_start(data: LaneData, center, prev: LaneResult, cfg: Settings):
+def _warm_start(data: LaneData, center, prev: Face | LaneResult, cfg: Settings):
     """One lane's scaled problem and the scaled multipliers of its warm start."""
     insp, sq = _prepare(data, center, cfg)
     return insp, sq, _to_scaled(sq, prev)
@@ -453,26 +469,27 @@ class WarmOutcome(NamedTuple):
     Attributes:
         result: the :class:`LaneResult` (``DONE`` when the face's point is certified,
             else ``kept`` at stage ``FAST``).
-        next_face: a :class:`LaneResult` whose positive multipliers mark the face one
-            primal-dual active-set step takes from the face's point (:func:`next_face`):
-            the next warm face to try on a lane that was not certified.
+        next_face: the :class:`Face` one primal-dual active-set step takes from the face's
+            point (:func:`next_face`; 1 on its rows and bounds, 0 elsewhere): the next warm
+            face to try on a lane that was not certified.
         moved: ``(chunk,)`` bool, ``next_face`` differs from the face just solved (never
             from a face without inequality rows or bounds: a cold start).
     """
 
     result: LaneResult
-    next_face: LaneResult
+    next_face: Face
     moved: jax.Array
 
 
-def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings,
+def warm_stage(data: LaneData, center, prev: Face | LaneResult, cfg: Settings,
                kept: LaneResult | None = None) -> WarmOutcome:
     """Solve the face of ``prev`` on a *chunk* of lanes (every argument with a leading lane
     axis; unlike the other stages, which take one lane): its positive multipliers and
     equality rows, its variables with a positive bound multiplier, by one Cholesky
     factorization of the reduced face system plus one refinement step; ``DONE`` when
-    certified, else ``kept`` (default ``prev``, whose multipliers are then the fast path's
-    warm start) at stage ``FAST``. Also the face an active-set step takes from the point
+    certified, else ``kept`` (a :class:`LaneResult`, whose iterations the result keeps;
+    default ``prev``, which must then be one) at stage ``FAST``: its multipliers are then
+    the fast path's warm start. Also the face an active-set step takes from the point
     (:class:`WarmOutcome`), which the driver tries next where this one failed.
 
     The chunk's face systems are solved at the smallest of :func:`face_slots` that holds
@@ -492,12 +509,11 @@ def warm_stage(data: LaneData, center, prev: LaneResult, cfg: Settings,
         largest = jnp.max(jnp.sum(sq.is_eq | (w0 > 0), axis=1))
         pt, rows2, hi2, lo2, moved = lax.switch(jnp.searchsorted(jnp.asarray(sizes), largest),
                                                 [at(s) for s in sizes], ops)
-    result = jax.vmap(partial(_warm_result, cfg=cfg))(data, insp, sq, pt, prev.iterations,
-                                                      prev if kept is None else kept)
+    kept = prev if kept is None else kept
+    result = jax.vmap(partial(_warm_result, cfg=cfg))(data, insp, sq, pt, kept.iterations,
+                                                      kept)
     dtype = prev.y.dtype
-    # (the driver reads a warm start's face from the signs of its multipliers only)
-    marker = prev._replace(y=rows2.astype(dtype), y_lb=lo2.astype(dtype),
-                           y_ub=hi2.astype(dtype))
+    marker = Face(y=rows2.astype(dtype), y_lb=lo2.astype(dtype), y_ub=hi2.astype(dtype))
     return WarmOutcome(result, marker, moved)
 
 
