@@ -144,7 +144,8 @@ def batched_solve(data: LaneData, init: tuple[QPSolution, ...] | None,
                              chunk)
 
         # (one loop over the faces, newest first: the warm stage is compiled once; a face
-        # is the multipliers only, so the attempts gather and write no other field)
+        # is its multipliers only, so besides the kept results the attempts gather, select
+        # and write three fields a lane)
         starts = [start(c) for c in init]
         candidates = jax.tree_util.tree_map(lambda *c: jnp.stack(c), *map(face_of, starts))
         lanes = jax.lax.fori_loop(0, len(init) * (1 + WARM_FACE_STEPS), attempt,
