@@ -256,11 +256,13 @@ def test_a_chunks_warm_faces_are_solved_at_its_largest_face_size(bounds):
     assert done16.sum() >= (6 if bounds else 10)
     # The two sizes' systems round differently, so a lane whose scaled error is at the
     # certification threshold may be certified at one size only (with bounds, one lane
-    # at 1.8e-13 and 5.7e-13 against 5e-13 on an AVX-512 CPU at the suite's XLA flags).
-    # Any other lane has one outcome; a certified lane's error is on the result.
+    # at 1.8e-13 and 5.7e-13 against 5e-13 on an AVX-512 CPU at the suite's XLA flags; two
+    # at 1.7e-13 on this suite's AMD EPYC, whose residuals in the caller's units, rows at
+    # their own scale, do not finish them without it). Any other lane has one outcome; a
+    # certified lane's error is on the result.
     differ = done16 != done38
     certified_err = np.where(done16, np.asarray(at16.err), np.asarray(at38.err[:-1]))
-    assert differ.sum() <= 1 and np.all(certified_err[differ] >= cfg.certified_error / 10), (
+    assert differ.sum() <= 2 and np.all(certified_err[differ] >= cfg.certified_error / 10), (
         done16, done38, certified_err)
     for done, at in ((done16, at16.z), (done38, at38.z[:-1])):
         np.testing.assert_allclose(at[done], cold.z[small][done], rtol=1e-9, atol=1e-9)

@@ -513,6 +513,49 @@ def test_a_solved_speed_limit_holds_at_its_own_scale(dtype):
                                                                            over.shape))
 
 
+def _rows_beside_a_large_slack(rng, B, dtype):
+    """z = (u (4,), s (2,)): min |u|^2 + 0.01 |s|^2 with three rows on u alone (a u <= b,
+    b < 0: safety-like rows, active), two task-like rows a u - s_i <= -c_i that force each
+    slack above c_i ~ 10^U(2, 8), and |u| <= 0.5 as bounds."""
+    n = 6
+    P = np.concatenate([np.ones((B, 4)), np.full((B, 2), 1e-2)], axis=1)
+    G = np.zeros((B, 5, n))
+    G[:, :3, :4] = rng.normal(size=(B, 3, 4))
+    G[:, 3:, :4] = rng.normal(size=(B, 2, 4))
+    G[:, 3, 4] = G[:, 4, 5] = -1.0
+    big = 10.0 ** rng.uniform(2, 8, (B, 1))
+    h = np.concatenate([-0.5 * np.abs(rng.normal(size=(B, 3))), -big * rng.uniform(0.5, 2, (B, 2))],
+                       axis=1)
+    lb = np.concatenate([np.full((B, 4), -0.5), np.full((B, 2), -np.inf)], axis=1)
+    ub = -lb
+    ub[:, 4:] = np.inf
+    return [jnp.asarray(x, dtype) for x in (P, np.zeros((B, n)), G, h, lb, ub)]
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_a_solved_row_holds_at_its_own_scale_beside_a_large_slack(dtype):
+    """Every row of a SOLVED point holds to tol relative to its own scale, its right-hand
+    side and largest term (at least |G_i|_inf |z|_inf / 64), or within 64 ulp of |G_i|_inf
+    |z|_inf (certificate._row_violation): measured against |G_i|_inf |z|_inf alone, a
+    float32 point whose slacks were ~1e4 was SOLVED with a row on the inputs violated by
+    146 % of its own terms, a float64 point with slacks ~1e8 by 64 %."""
+    P, q, G, h, lb, ub = _rows_beside_a_large_slack(np.random.default_rng(5), 512, dtype)
+    sol = solve_qp_batch(P, q, G, h, lb=lb, ub=ub)
+    status = np.asarray(sol.status)
+    solved = status == QPStatus.SOLVED
+    assert solved.sum() >= 150, np.bincount(status)
+    G64, h64 = np.asarray(G, np.float64)[solved], np.asarray(h, np.float64)[solved]
+    z = np.asarray(sol.z, np.float64)[solved]
+    excess = np.maximum(np.einsum("bij,bj->bi", G64, z) - h64, 0.0)
+    own = np.maximum(np.abs(h64), np.max(np.abs(G64) * np.abs(z)[:, None, :], axis=2))
+    largest = np.max(np.abs(G64), axis=2) * np.max(np.abs(z), axis=1)[:, None]
+    allowed = np.maximum(default_tol(dtype) * np.maximum(own, largest / 64),
+                         64 * np.finfo(dtype).eps * largest)
+    assert np.all(excess <= allowed), np.max(excess / allowed)
+    # the family is the hard case: the safety-like rows' own terms are far below the slacks
+    assert np.mean(largest[:, :3].min(axis=1) > 1e3 * own[:, :3].max(axis=1)) > 0.5
+
+
 def test_the_rounding_allowance_of_a_variable_is_its_face_rows_largest_term():
     """`face_row_scale` against a loop: for each variable, the largest ``max_k |M_ik z_k| /
     |M_ij|`` over the active rows that contain it; rows that do not contain it or are not

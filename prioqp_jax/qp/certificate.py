@@ -29,12 +29,36 @@ def _max(x):
     return jnp.max(jnp.where(jnp.isnan(x), jnp.inf, x), initial=0.0)
 
 
+#: A row's own scale is at least this share of ``|G_i|_inf |z|_inf`` (:func:`_row_violation`).
+ROW_SCALE_FLOOR = 1.0 / 64.0
+#: A row's violation within this many ulp of ``|G_i|_inf |z|_inf`` is rounding.
+ROW_ROUNDING_ULPS = 64.0
+
+
+def _row_violation(excess, M, rhs, z, largest):
+    """Each row's violation ``excess (r,)`` (``>= 0``) relative to the row's own scale: its
+    right-hand side and its largest term, ``max(|rhs_i|, max_j |M_ij z_j|)``, but at least
+    ``ROW_SCALE_FLOOR`` of ``largest`` (``|M_i|_inf |z|_inf``); 0 within
+    ``ROW_ROUNDING_ULPS`` ulp of ``largest``.
+
+    Why the row's own terms: ``|z|_inf`` may be a slack of 1e4 while the row is a safety
+    constraint on inputs of 0.5, and ``tol |M_i|_inf |z|_inf`` would then accept a violation
+    larger than the row itself. Why the floor: a row whose terms should all be 0 (a
+    priority row ``delta_i >= l delta_j`` at ``delta = 0``) holds only to the rounding of the
+    point's larger entries, a few hundred ulp of them in float64 (the Monte-Carlo study at
+    rest), which against its own terms would be a violation of 100 %."""
+    own = jnp.maximum(jnp.abs(rhs), jnp.max(jnp.abs(M) * jnp.abs(z), axis=1, initial=0.0))
+    noise = excess <= ROW_ROUNDING_ULPS * jnp.finfo(excess.dtype).eps * largest
+    return jnp.where(noise, 0.0, _ratio(excess, jnp.maximum(own, ROW_SCALE_FLOOR * largest)))
+
+
 def kkt_residual(P, q, G, h, A, b, lb, ub, z, y_ineq, y_eq, y_lb, y_ub, *, bounds=True):
     """The largest relative KKT violation of ``(z, y)`` (``QPSolution.kkt_residual``).
 
-    A row's violation is measured against ``max(|h_i|, |G_i|_inf |z|_inf)``, a bound's
-    against its own scale ``max(|lb_j|, |z_j|)`` (``ub`` alike), complementarity and
-    stationarity against the terms' magnitudes (see the comments below).
+    A row's violation is measured against its own scale ``max(|h_i|, max_j |G_ij z_j|)``
+    (at least ``|G_i|_inf |z|_inf / 64``: :func:`_row_violation`), a bound's against its
+    own ``max(|lb_j|, |z_j|)`` (``ub`` alike), complementarity and stationarity against the
+    terms' magnitudes (see the comments below).
 
     Rows with ``h = +inf`` and infinite bounds are absent. Args are one problem's data
     (``P (n,)`` or ``(n, n)``, ``q (n,)``, ``G (m, n)``, ``h (m,)``, ``A (p, n)``, ``b (p,)``,
@@ -64,7 +88,7 @@ def kkt_residual(P, q, G, h, A, b, lb, ub, z, y_ineq, y_eq, y_lb, y_ub, *, bound
         stat = stat + A.T @ y_eq
         stat_terms = stat_terms + jnp.abs(A).T @ jnp.abs(y_eq)
         scale = jnp.maximum(scale, jnp.max(An * jnp.abs(y_eq), initial=0.0))
-        parts.append(_ratio(jnp.abs(A @ z - b), jnp.maximum(jnp.abs(b), An * zinf)))
+        parts.append(_row_violation(jnp.abs(A @ z - b), A, b, z, An * zinf))
     if bounds:
         stat = stat + y_ub - y_lb
         stat_terms = stat_terms + jnp.abs(y_ub) + jnp.abs(y_lb)
@@ -74,11 +98,13 @@ def kkt_residual(P, q, G, h, A, b, lb, ub, z, y_ineq, y_eq, y_lb, y_ub, *, bound
     # multiplier, for a row with a multiplier), sign; an absent row must carry none
     present = h < jnp.inf
     h0 = jnp.where(present, h, 0.0)
+    Gz = G @ z
     row_scale = jnp.maximum(jnp.abs(h0), Gn * zinf)
-    slack = _ratio(h0 - G @ z, row_scale)
+    slack = _ratio(h0 - Gz, row_scale)
     mult = _ratio(Gn * y_ineq, scale)
-    rows = jnp.maximum(-slack, jnp.where(y_ineq != 0, jnp.minimum(jnp.abs(mult), jnp.abs(slack)),
-                                         0.0))
+    over = _row_violation(jnp.maximum(Gz - h0, 0.0), G, h0, z, Gn * zinf)
+    rows = jnp.maximum(over, jnp.where(y_ineq != 0, jnp.minimum(jnp.abs(mult), jnp.abs(slack)),
+                                       0.0))
     rows = jnp.maximum(rows, -mult)
     parts.append(jnp.where(present, rows, jnp.where(y_ineq != 0, jnp.inf, 0.0)))
     if bounds:

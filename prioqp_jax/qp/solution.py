@@ -16,7 +16,8 @@ class QPStatus(enum.IntEnum):
     Only ``SOLVED`` promises a point: every row and bound satisfied, and the KKT
     conditions holding, to ``tol`` relative to their own scale in the caller's units
     (``QPSolution.kkt_residual <= tol``, checked on the returned point; a bound's scale is
-    ``max(|ub_j|, |z_j|)``, a row's ``max(|h_i|, |G_i|_inf |z|_inf)``).
+    ``max(|ub_j|, |z_j|)``, a row's ``max(|h_i|, max_j |G_ij z_j|)``, at least
+    ``|G_i|_inf |z|_inf / 64``, with 64 ulp of the latter counted as rounding).
     """
 
     SOLVED = 0
@@ -94,7 +95,9 @@ class QPSolution(NamedTuple):
             plus proximal outer steps.
         kkt_residual: scalar, the largest relative KKT violation of the returned point in
             the caller's units (what ``SOLVED`` is checked against, ``<= tol``): each row's
-            violation over ``max(|h_i|, |G_i|_inf |z|_inf)``, each bound's over its own
+            violation over its own scale ``max(|h_i|, max_j |G_ij z_j|)`` (at least
+            ``|G_i|_inf |z|_inf / 64``; 0 within 64 ulp of ``|G_i|_inf |z|_inf``), each
+            bound's over its own
             scale ``max(|bound|, |z_j|)`` (its complementarity over ``max(|bound|,
             |z|_inf)``), stationarity
             ``|Pz + q + G'y + A'y_eq + y_ub - y_lb|_inf`` over the largest of its terms and
