@@ -257,9 +257,9 @@ def test_a_chunks_warm_faces_are_solved_at_its_largest_face_size(bounds):
     # The two sizes' systems round differently, so a lane whose scaled error is at the
     # certification threshold may be certified at one size only (with bounds, one lane
     # at 1.8e-13 and 5.7e-13 against 5e-13 on an AVX-512 CPU at the suite's XLA flags; two
-    # at 1.7e-13 on this suite's AMD EPYC, whose residuals in the caller's units, rows at
-    # their own scale, do not finish them without it). Any other lane has one outcome; a
-    # certified lane's error is on the result.
+    # at 1.7e-13 on an AMD EPYC, where their residuals in the caller's units, rows at their
+    # own scale, do not finish them first). Any other lane has one outcome; a certified
+    # lane's error is on the result.
     differ = done16 != done38
     certified_err = np.where(done16, np.asarray(at16.err), np.asarray(at38.err[:-1]))
     assert differ.sum() <= 2 and np.all(certified_err[differ] >= cfg.certified_error / 10), (

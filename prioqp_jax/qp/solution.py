@@ -97,9 +97,8 @@ class QPSolution(NamedTuple):
             the caller's units (what ``SOLVED`` is checked against, ``<= tol``): each row's
             violation over its own scale ``max(|h_i|, max_j |G_ij z_j|)`` (at least
             ``|G_i|_inf |z|_inf / 64``; 0 within 64 ulp of ``|G_i|_inf |z|_inf``), each
-            bound's over its own
-            scale ``max(|bound|, |z_j|)`` (its complementarity over ``max(|bound|,
-            |z|_inf)``), stationarity
+            bound's over its own scale ``max(|bound|, |z_j|)`` (its complementarity over
+            ``max(|bound|, |z|_inf)``), stationarity
             ``|Pz + q + G'y + A'y_eq + y_ub - y_lb|_inf`` over the largest of its terms and
             each of its components over the sum of that component's own terms' magnitudes
             (unless it is within ``64 ulp`` of the largest terms: rounding), and
