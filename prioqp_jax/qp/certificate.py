@@ -98,11 +98,10 @@ def kkt_residual(P, q, G, h, A, b, lb, ub, z, y_ineq, y_eq, y_lb, y_ub, *, bound
     # multiplier, for a row with a multiplier), sign; an absent row must carry none
     present = h < jnp.inf
     h0 = jnp.where(present, h, 0.0)
-    Gz = G @ z
-    row_scale = jnp.maximum(jnp.abs(h0), Gn * zinf)
-    slack = _ratio(h0 - Gz, row_scale)
+    Gz, largest = G @ z, Gn * zinf
+    slack = _ratio(h0 - Gz, jnp.maximum(jnp.abs(h0), largest))
     mult = _ratio(Gn * y_ineq, scale)
-    over = _row_violation(jnp.maximum(Gz - h0, 0.0), G, h0, z, Gn * zinf)
+    over = _row_violation(jnp.maximum(Gz - h0, 0.0), G, h0, z, largest)
     rows = jnp.maximum(over, jnp.where(y_ineq != 0, jnp.minimum(jnp.abs(mult), jnp.abs(slack)),
                                        0.0))
     rows = jnp.maximum(rows, -mult)
